@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Install everything surfkf needs on a fresh Debian machine: the system library open3d loads at
+# import (libusb-1.0-0) and the Python package with its test extras. Safe to run repeatedly.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+
+need_libusb() { ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; }
+if need_libusb; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing libusb-1.0-0 (open3d needs it at import)"
+    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null
+  else
+    echo "[setup] ERROR: open3d needs the system library libusb-1.0-0, which is missing." >&2
+    echo "[setup]        Install it as root:  apt-get install libusb-1.0-0" >&2
+    exit 1
+  fi
+fi
+
+if ! "$PY" -c "import surfkf, open3d, pyamg, trimesh, pytest, matplotlib" >/dev/null 2>&1 \
+   || [ "${SURFKF_REINSTALL:-0}" = 1 ]; then
+  echo "[setup] installing surfkf and its Python dependencies"
+  "$PY" -m pip install -q --disable-pip-version-check -e ".[test,plot]"
+fi
+"$PY" -c "import open3d" >/dev/null 2>&1 || { echo "[setup] ERROR: open3d does not import" >&2; exit 1; }

@@ -1,0 +1,155 @@
+"""Spring measurements of range data on a surface (eqs. 10-12, 20, Appendix B).
+
+Two parameterizations are offered.
+
+* **Positions** (:func:`position_springs`): the state is the vertex positions ``X : (n, 3)``;
+  a data point ``d_i`` attached at barycentric location ``x_i`` gives the row ``H_i`` with
+  ``H_i X = v(x_i)`` and stiffness ``1 / sigma_i^2`` (eq. 10).  The three coordinates decouple, so
+  one scalar ``(n, n)`` system serves all three columns.
+* **Normal offsets** (:func:`spring_terms`, :func:`point_to_plane_terms`): the state is a scalar
+  offset ``delta`` per vertex along fixed unit directions ``N`` (the vertex normals of the
+  linearization surface), ``X = X0 + diag(delta) N``.  This is the linearization of eqs. (30-31)
+  used by the iterative fit and by the filter: the attachment point moves with
+  ``dv(x_i) = sum_k b_ik N_k delta_k``, so a fixed-attachment spring is exactly quadratic in
+  ``delta`` and the Jacobian rows are ``b_ik N_k`` (3 rows per point), while the point-to-plane
+  spring (the limit of a slippery spring, Appendix B) keeps only the component along the
+  attached triangle's normal ``n_i``: rows ``b_ik (n_i . N_k)``.
+
+Each term function returns a :class:`Measurement` ``(H, Rinv, r)`` in the offset space, whose
+normal equations ``H^T R^-1 H delta = H^T R^-1 r`` are the data part of eq. (12).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InputError
+from .surface import Attachment, TriMesh
+from .validate import as_points, as_sigma
+
+__all__ = ["Measurement", "position_springs", "spring_terms", "point_to_plane_terms"]
+
+
+@dataclass
+class Measurement:
+    """A linear(ized) Gaussian measurement ``r = H delta + noise``, ``noise ~ N(0, R)`` (eq. 24).
+
+    Attributes
+    ----------
+    H : (m, n) csr_matrix
+        Measurement matrix (eq. 31: the Jacobian at the linearization point).
+    Rinv : (m,) float64
+        Diagonal of ``R^-1`` (spring stiffnesses ``1 / sigma^2``).
+    r : (m,) float64
+        Residual at the linearization point (``d - h(u_hat)``).
+    """
+
+    H: sp.csr_matrix
+    Rinv: np.ndarray
+    r: np.ndarray
+
+    @property
+    def m(self) -> int:
+        return int(self.r.shape[0])
+
+    def normal_equations(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """``(H^T R^-1 H, H^T R^-1 r)``."""
+        HtRi = (self.H.T.multiply(self.Rinv[None, :])).tocsr()
+        return (HtRi @ self.H).tocsr(), HtRi @ self.r
+
+    def energy(self, delta=None) -> float:
+        """``1/2 (r - H delta)^T R^-1 (r - H delta)`` (eq. 20)."""
+        res = self.r if delta is None else self.r - self.H @ delta
+        return 0.5 * float(np.sum(self.Rinv * res * res))
+
+    @staticmethod
+    def empty(n: int) -> "Measurement":
+        return Measurement(sp.csr_matrix((0, n)), np.zeros(0), np.zeros(0))
+
+
+def _prepare(mesh: TriMesh, points, sigma, att: Attachment | None):
+    P = as_points(points, "points")
+    s = as_sigma(sigma, P.shape[0])
+    if att is None:
+        att = mesh.closest_points(P)
+    elif len(att) != P.shape[0]:
+        raise InputError(f"attachment: expected {P.shape[0]} rows, got {len(att)}")
+    return P, s, att
+
+
+def position_springs(mesh: TriMesh, points, sigma, att: Attachment | None = None):
+    """Springs in the position parameterization (eq. 10).
+
+    Parameters
+    ----------
+    mesh : TriMesh
+    points : (m, 3) float64
+        Data ``d``.
+    sigma : float or (m,) float64
+        Noise standard deviation per point; stiffness ``1 / sigma^2``.
+    att : Attachment, optional
+        Where each point attaches (default: its closest surface point).
+
+    Returns
+    -------
+    H : (m, n) csr_matrix
+        Barycentric interpolation (``H @ V`` = attachment points).
+    Rinv : (m,) float64
+    d : (m, 3) float64
+    """
+    P, s, att = _prepare(mesh, points, sigma, att)
+    return mesh.interpolation_matrix(att), 1.0 / s**2, P
+
+
+def _directions(mesh: TriMesh, N):
+    if N is None:
+        return mesh.vertex_normals
+    N = np.asarray(N, dtype=np.float64)
+    if N.shape != (mesh.n_vertices, 3):
+        raise InputError(f"N: expected shape ({mesh.n_vertices}, 3), got {N.shape}")
+    return N
+
+
+def spring_terms(mesh: TriMesh, points, sigma, att: Attachment | None = None, N=None) -> Measurement:
+    """Fixed-attachment springs in the normal-offset parameterization.
+
+    Three rows per point (x, y, z of ``d_i - v(x_i)``); exactly quadratic in ``delta``, and an
+    upper bound of the squared point-to-surface distance for any ``delta`` (so re-attaching at
+    the closest point can only lower it: the fit is a majorize-minimize iteration).
+    """
+    P, s, att = _prepare(mesh, points, sigma, att)
+    N = _directions(mesh, N)
+    m = P.shape[0]
+    if m == 0:
+        return Measurement.empty(mesh.n_vertices)
+    cols = mesh.F[att.face]  # (m, 3)
+    # rows (i, c): sum_k b_ik N[cols_ik, c] delta_cols_ik
+    vals = att.bary[:, :, None] * N[cols]  # (m, 3 vertices, 3 coords)
+    rows = (np.arange(m)[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, axis=1)
+    H = sp.csr_matrix(
+        (vals.ravel(), (rows.ravel(), np.repeat(cols[:, :, None], 3, axis=2).ravel())),
+        shape=(3 * m, mesh.n_vertices),
+    )
+    r = (P - att.points).ravel()
+    return Measurement(H, np.repeat(1.0 / s**2, 3), r)
+
+
+def point_to_plane_terms(mesh: TriMesh, points, sigma, att: Attachment | None = None, N=None) -> Measurement:
+    """Point-to-plane springs (the tangentially free limit of a slippery spring).
+
+    One row per point: ``n_i . (d_i - v(x_i))`` with Jacobian ``b_ik (n_i . N_k)``, ``n_i`` the
+    attached triangle's unit normal.  A tangential displacement of ``d_i`` leaves it unchanged.
+    """
+    P, s, att = _prepare(mesh, points, sigma, att)
+    N = _directions(mesh, N)
+    m = P.shape[0]
+    if m == 0:
+        return Measurement.empty(mesh.n_vertices)
+    cols = mesh.F[att.face]
+    vals = att.bary * np.einsum("mj,mkj->mk", att.normals, N[cols])
+    H = sp.csr_matrix((vals.ravel(), (np.repeat(np.arange(m), 3), cols.ravel())), shape=(m, mesh.n_vertices))
+    r = np.einsum("mj,mj->m", att.normals, P - att.points)
+    return Measurement(H, 1.0 / s**2, r)

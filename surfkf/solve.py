@@ -1,0 +1,395 @@
+"""MAP estimation: sparse SPD solves with multigrid (pyamg), precompute-then-solve.
+
+The MAP surface of a quadratic prior and Gaussian springs solves eq. (12),
+
+    (K + H^T R^-1 H) u = H^T R^-1 d   (+ K u_rest when the prior has a rest shape),
+
+i.e. ``A u = b`` (eq. 13).  :class:`MapSolver` holds a multigrid hierarchy for ``A`` and reuses it:
+when only the data term changes (a new scan, re-attached springs) :meth:`MapSolver.update` keeps
+the hierarchy's interpolation operators and recomputes only the Galerkin coarse operators,
+the smoothers and the coarse factorization, which is several times cheaper than a rebuild and
+converges nearly as fast as a fresh hierarchy.
+
+Choice of multigrid (measured, see ``scripts/bench_solver.py`` and ``docs/solver.md``):
+
+* membrane (order 1) systems: classical Ruge-Stuben AMG as a CG preconditioner;
+* thin-plate (order 2) systems: smoothed aggregation with the near-null space ``B = {1, x, y}``
+  (meshes ``{1, x, y, z}``) and energy-minimizing prolongation smoothing, as a CG preconditioner;
+  pyamg's default smoothed aggregation (``B = 1``, Jacobi prolongation smoothing) needs several
+  times more iterations or stalls on strongly smoothed thin plates.
+
+Small systems (and the tests' references) use a sparse direct solve.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .errors import ConvergenceError, InputError
+
+__all__ = [
+    "SolveInfo",
+    "MapSolver",
+    "DirectSolver",
+    "map_system",
+    "map_estimate",
+    "spd_solve",
+]
+
+#: Systems with at most this many unknowns are solved directly by ``method="auto"``.
+DIRECT_THRESHOLD = 4000
+
+
+@dataclass
+class SolveInfo:
+    """What a solve did.
+
+    Attributes
+    ----------
+    iterations : int
+        Krylov iterations (summed over right-hand-side columns); 0 for a direct solve.
+    residuals : list of float
+        Relative residual norms ``|b - A x| / |b|`` per iteration (last column solved).
+    converged : bool
+        Whether every column reached ``rtol``.
+    method : str
+        ``'rs'``, ``'sa'`` or ``'direct'``.
+    final_residual : float
+        Largest relative residual over the columns at exit.
+    """
+
+    iterations: int = 0
+    residuals: list = field(default_factory=list)
+    converged: bool = True
+    method: str = "direct"
+    final_residual: float = 0.0
+
+
+def _as_square_csr(A, name="A") -> sp.csr_matrix:
+    if not sp.issparse(A):
+        raise InputError(f"{name}: expected a scipy.sparse matrix, got {type(A).__name__}")
+    if A.shape[0] != A.shape[1]:
+        raise InputError(f"{name}: expected a square matrix, got shape {A.shape}")
+    A = sp.csr_matrix(A, dtype=np.float64)
+    if A.nnz and not np.isfinite(A.data).all():
+        raise InputError(f"{name}: contains NaN or inf entries")
+    return A
+
+
+def _rhs(b, n) -> np.ndarray:
+    b = np.asarray(b, dtype=np.float64)
+    if b.shape[0] != n or b.ndim > 2:
+        raise InputError(f"b: expected shape ({n},) or ({n}, k), got {b.shape}")
+    if not np.isfinite(b).all():
+        raise InputError("b: contains NaN or inf")
+    return b
+
+
+class DirectSolver:
+    """Sparse direct solver with the same interface as :class:`MapSolver` (a reference).
+
+    Parameters
+    ----------
+    A : (n, n) sparse SPD matrix
+    """
+
+    method = "direct"
+
+    def __init__(self, A):
+        self.A = _as_square_csr(A)
+        self._lu = spla.splu(self.A.tocsc())
+
+    def update(self, A) -> None:
+        """Refactor for a new matrix ``A``."""
+        self.__init__(A)
+
+    def solve(self, b, x0=None, rtol=None):
+        """Solve ``A x = b``; ``b : (n,) or (n, k)``.  Returns ``(x, SolveInfo)``."""
+        b = _rhs(b, self.A.shape[0])
+        x = self._lu.solve(b)
+        res = _relres(self.A, x, b)
+        return x, SolveInfo(0, [res], True, "direct", res)
+
+
+def _relres(A, x, b) -> float:
+    bn = np.linalg.norm(b, axis=0)
+    rn = np.linalg.norm(b - A @ x, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(bn > 0, rn / np.where(bn > 0, bn, 1.0), rn)
+    return float(np.max(r))
+
+
+class MapSolver:
+    """Multigrid-preconditioned CG for SPD systems ``A x = b`` with hierarchy reuse.
+
+    Parameters
+    ----------
+    A : (n, n) sparse SPD matrix
+        System matrix, e.g. ``K + H^T R^-1 H`` (eq. 12).
+    method : {'auto', 'rs', 'sa', 'direct'}
+        ``'rs'``: classical AMG (best for membrane, order 1).  ``'sa'``: smoothed aggregation
+        with near-null space and energy prolongation smoothing (needed for thin plate, order 2).
+        ``'auto'``: ``'direct'`` for ``n <= DIRECT_THRESHOLD``, else ``'rs'`` for ``order == 1``
+        and ``'sa'`` otherwise.
+    order : int
+        Highest derivative order in the prior (1 membrane, 2 thin plate); used by ``'auto'``.
+    coordinates : (n, p) float64, optional
+        Node coordinates; for ``'sa'`` the near-null space is ``B = [1, coordinates]`` (the fields
+        a thin plate does not penalize), columns scaled to unit RMS.
+    near_null_space : (n, k) float64, optional
+        Explicit near-null space for ``'sa'`` (overrides ``coordinates``).
+    rtol : float
+        Default relative residual tolerance.
+    maxiter : int
+        Maximum CG iterations per right-hand side.
+    strict : bool
+        Raise :class:`~surfkf.errors.ConvergenceError` when ``rtol`` is not reached.
+
+    Notes
+    -----
+    ``update(A_new)`` requires the same sparsity pattern *class* (same unknowns); it keeps the
+    interpolation operators P (and R = P^T), and recomputes ``A_{l+1} = R A_l P``, the smoothers
+    and the coarse-grid factorization.
+    """
+
+    def __init__(
+        self,
+        A,
+        *,
+        method: str = "auto",
+        order: int = 1,
+        coordinates=None,
+        near_null_space=None,
+        rtol: float = 1e-8,
+        maxiter: int = 500,
+        strict: bool = False,
+    ):
+        self.A = _as_square_csr(A)
+        n = self.A.shape[0]
+        if method not in ("auto", "rs", "sa", "direct"):
+            raise InputError(f"method: expected 'auto', 'rs', 'sa' or 'direct', got {method!r}")
+        if method == "auto":
+            method = "direct" if n <= DIRECT_THRESHOLD else ("rs" if order <= 1 else "sa")
+        self.method = method
+        self.rtol = float(rtol)
+        self.maxiter = int(maxiter)
+        self.strict = bool(strict)
+        self._B = None
+        if method == "sa":
+            self._B = self._near_null(n, coordinates, near_null_space)
+        self._build()
+
+    @staticmethod
+    def _near_null(n, coordinates, near_null_space):
+        if near_null_space is not None:
+            B = np.asarray(near_null_space, dtype=np.float64)
+            if B.ndim == 1:
+                B = B[:, None]
+            if B.shape[0] != n:
+                raise InputError(f"near_null_space: expected {n} rows, got shape {B.shape}")
+            return np.ascontiguousarray(B)
+        cols = [np.ones(n)]
+        if coordinates is not None:
+            X = np.asarray(coordinates, dtype=np.float64)
+            if X.ndim == 1:
+                X = X[:, None]
+            if X.shape[0] != n:
+                raise InputError(f"coordinates: expected {n} rows, got shape {X.shape}")
+            for c in X.T:
+                c = c - c.mean()
+                s = np.sqrt(np.mean(c * c))
+                if s > 0:  # a flat axis (z of a planar grid) adds nothing
+                    cols.append(c / s)
+        return np.ascontiguousarray(np.column_stack(cols))
+
+    def _build(self):
+        import pyamg
+
+        if self.method == "direct":
+            self._direct = DirectSolver(self.A)
+            self.ml = None
+            return
+        if self.method == "rs":
+            self.ml = pyamg.ruge_stuben_solver(self.A, max_coarse=500, keep=False)
+        else:
+            self.ml = pyamg.smoothed_aggregation_solver(
+                self.A,
+                B=self._B,
+                smooth="energy",
+                strength=("symmetric", {"theta": 0.0}),
+                max_coarse=500,
+            )
+
+    def update(self, A) -> None:
+        """Replace the matrix, reusing the hierarchy's interpolation.
+
+        Use when only the data term changed (same unknowns, prior unchanged or nearly so).
+        """
+        A = _as_square_csr(A)
+        if A.shape != self.A.shape:
+            raise InputError(f"update: expected shape {self.A.shape}, got {A.shape}")
+        self.A = A
+        if self.method == "direct":
+            self._direct = DirectSolver(A)
+            return
+        from pyamg.multilevel import coarse_grid_solver
+        from pyamg.relaxation.smoothing import change_smoothers
+
+        levels = self.ml.levels
+        levels[0].A = A
+        for i in range(len(levels) - 1):
+            P = levels[i].P
+            R = levels[i].R if hasattr(levels[i], "R") else P.T
+            Ac = (R @ levels[i].A @ P).tocsr()
+            Ac.sort_indices()
+            levels[i + 1].A = Ac
+        for lvl in levels:  # cached formats of the old matrices would be stale
+            for attr in ("Acsr", "Acsc", "Absr"):
+                if hasattr(lvl, attr):
+                    delattr(lvl, attr)
+        sm = ("gauss_seidel", {"sweep": "symmetric"})
+        change_smoothers(self.ml, sm, sm)
+        self.ml.coarse_solver = coarse_grid_solver("pinv")
+
+    def solve(self, b, x0=None, rtol=None):
+        """Solve ``A x = b`` with preconditioned CG (or directly).
+
+        Parameters
+        ----------
+        b : (n,) or (n, k) float64
+            Right-hand side(s); columns are solved one after another with the same hierarchy.
+        x0 : same shape as ``b``, optional
+            Warm start (e.g. the previous solution).
+        rtol : float, optional
+            Relative residual tolerance (default: the solver's).
+
+        Returns
+        -------
+        x : same shape as ``b``
+        info : SolveInfo
+        """
+        n = self.A.shape[0]
+        b = _rhs(b, n)
+        if self.method == "direct":
+            return self._direct.solve(b)
+        tol = self.rtol if rtol is None else float(rtol)
+        B2 = b.reshape(n, -1)
+        X0 = None
+        if x0 is not None:
+            X0 = np.asarray(x0, dtype=np.float64).reshape(n, -1)
+            if X0.shape != B2.shape:
+                raise InputError(f"x0: expected shape {b.shape}, got {np.shape(x0)}")
+        X = np.empty_like(B2)
+        total_it = 0
+        worst = 0.0
+        converged = True
+        residuals: list = []
+        for k in range(B2.shape[1]):
+            bk = B2[:, k]
+            bn = np.linalg.norm(bk)
+            if bn == 0.0:
+                X[:, k] = 0.0
+                continue
+            res: list = []
+            xk = self.ml.solve(
+                bk,
+                x0=None if X0 is None else X0[:, k].copy(),
+                tol=tol,
+                maxiter=self.maxiter,
+                accel="cg",
+                residuals=res,
+            )
+            X[:, k] = xk
+            # pyamg reports absolute residual norms for CG; convert to relative.
+            residuals = [r / bn for r in res]
+            total_it += max(len(res) - 1, 0)
+            rk = float(np.linalg.norm(bk - self.A @ xk) / bn)
+            worst = max(worst, rk)
+            if rk > 10 * tol:
+                converged = False
+        if not converged and self.strict:
+            raise ConvergenceError(
+                f"{self.method} multigrid CG reached relative residual {worst:.3g} > rtol {tol:.3g} "
+                f"in {self.maxiter} iterations"
+            )
+        return X.reshape(b.shape), SolveInfo(total_it, residuals, converged, self.method, worst)
+
+    def aspreconditioner(self):
+        """The hierarchy as a ``scipy.sparse.linalg.LinearOperator`` (one V-cycle)."""
+        if self.ml is None:
+            return spla.LinearOperator(self.A.shape, matvec=lambda v: self._direct.solve(v)[0])
+        return self.ml.aspreconditioner(cycle="V")
+
+
+def map_system(K, H, Rinv, d, *, rest=None):
+    """Assemble the MAP normal equations (eq. 12).
+
+    Parameters
+    ----------
+    K : (n, n) sparse
+        Prior stiffness (eq. 8).
+    H : (m, n) sparse
+        Measurement (interpolation) matrix.
+    Rinv : (m,) float64 or (m, m) sparse
+        Inverse measurement covariance (spring stiffnesses 1/sigma^2).
+    d : (m,) or (m, k) float64
+        Data.
+    rest : (n,) or (n, k) float64, optional
+        Rest shape of the prior: ``E_p = 1/2 (u - rest)^T K (u - rest)``.
+
+    Returns
+    -------
+    A : (n, n) csr
+        ``K + H^T R^-1 H``.
+    b : (n,) or (n, k)
+        ``H^T R^-1 d + K rest``.
+    """
+    K = _as_square_csr(K, "K")
+    n = K.shape[0]
+    if not sp.issparse(H) or H.shape[1] != n:
+        raise InputError(f"H: expected a sparse (m, {n}) matrix, got {getattr(H, 'shape', type(H))}")
+    m = H.shape[0]
+    if sp.issparse(Rinv):
+        if Rinv.shape != (m, m):
+            raise InputError(f"Rinv: expected ({m}, {m}), got {Rinv.shape}")
+        Ri = sp.csr_matrix(Rinv)
+    else:
+        r = np.asarray(Rinv, dtype=np.float64)
+        if r.ndim == 0:
+            r = np.full(m, float(r))
+        if r.shape != (m,) or (r < 0).any() or not np.isfinite(r).all():
+            raise InputError(f"Rinv: expected ({m},) finite non-negative weights, got shape {r.shape}")
+        Ri = sp.diags(r)
+    d = np.asarray(d, dtype=np.float64)
+    if d.shape[0] != m or not np.isfinite(d).all():
+        raise InputError(f"d: expected {m} finite rows, got shape {d.shape}")
+    HtRi = (H.T @ Ri).tocsr()
+    A = (K + HtRi @ H).tocsr()
+    b = HtRi @ d
+    if rest is not None:
+        rest = np.asarray(rest, dtype=np.float64)
+        if rest.shape[0] != n:
+            raise InputError(f"rest: expected {n} rows, got shape {rest.shape}")
+        b = b + K @ rest
+    return A, b
+
+
+def map_estimate(K, H, Rinv, d, *, rest=None, x0=None, **solver_options):
+    """One-shot MAP estimate (eq. 12): returns ``(u, SolveInfo)``.
+
+    ``solver_options`` go to :class:`MapSolver` (``method``, ``order``, ``coordinates``,
+    ``rtol``...).  For repeated solves with the same unknowns, build a :class:`MapSolver` once
+    and call :meth:`MapSolver.update`.
+    """
+    A, b = map_system(K, H, Rinv, d, rest=rest)
+    solver = MapSolver(A, **solver_options)
+    return solver.solve(b, x0=x0)
+
+
+def spd_solve(A, b) -> np.ndarray:
+    """Direct sparse solve of ``A x = b`` (reference for tests and small systems)."""
+    return DirectSolver(A).solve(b)[0]

@@ -1,0 +1,208 @@
+"""Triangle-mesh surfaces: geometry, closest-point attachment of data, barycentric interpolation.
+
+:class:`TriMesh` is a thin façade (trimesh-style) over plain functions: it validates ``V, F``
+once, caches derived quantities, and answers closest-point queries with open3d's C++
+``RaycastingScene`` (point-to-triangle, with triangle ids and barycentric coordinates).  The
+vertex order is the state order of every estimator in surfkf: nothing here reorders or merges
+vertices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+from .validate import as_faces, as_points, as_vertices
+
+__all__ = ["TriMesh", "Attachment", "barycentric_matrix"]
+
+
+@dataclass(frozen=True)
+class Attachment:
+    """Where data points attach to a surface (their closest surface points).
+
+    Attributes
+    ----------
+    face : (m,) int64
+        Triangle index of each attachment.
+    bary : (m, 3) float64
+        Barycentric coordinates within that triangle (rows sum to 1, non-negative).
+    points : (m, 3) float64
+        Attachment locations ``sum_k bary[:, k] * V[F[face, k]]``.
+    normals : (m, 3) float64
+        Unit normals of the attached triangles.
+    """
+
+    face: np.ndarray
+    bary: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.face.shape[0])
+
+
+def barycentric_matrix(F: np.ndarray, face: np.ndarray, bary: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+    """Interpolation matrix ``H : (m, n)`` with ``H @ V = sum_k bary[:, k] V[F[face, k]]``.
+
+    Parameters
+    ----------
+    F : (t, 3) int64
+        Triangles.
+    face : (m,) int64
+        Triangle of each row.
+    bary : (m, 3) float64
+        Barycentric weights.
+    n_vertices : int
+        Number of columns.
+
+    Returns
+    -------
+    H : (m, n) csr_matrix
+        The spring measurement matrix of eq. (10) for attachments on a mesh.
+    """
+    m = face.shape[0]
+    rows = np.repeat(np.arange(m), 3)
+    cols = F[face].ravel()
+    return sp.csr_matrix((bary.ravel(), (rows, cols)), shape=(m, n_vertices))
+
+
+class TriMesh:
+    """A triangle mesh ``(V, F)`` with cached geometry and closest-point queries.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Vertex positions.
+    F : (m, 3) int64
+        Triangles (counter-clockwise seen from outside for closed meshes).
+    """
+
+    def __init__(self, V, F):
+        self.V = as_vertices(V)
+        self.F = as_faces(F, self.V.shape[0])
+        if self.F.shape[0] == 0:
+            from .errors import InputError
+
+            raise InputError("F: a surface needs at least one triangle")
+        self.V.setflags(write=False)
+        self.F.setflags(write=False)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.V.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.F.shape[0])
+
+    def with_vertices(self, V) -> "TriMesh":
+        """A new mesh with the same faces and new vertex positions."""
+        return TriMesh(V, self.F)
+
+    @cached_property
+    def face_normals(self) -> np.ndarray:
+        """(m, 3) float64 unit face normals (zero for degenerate faces)."""
+        a, b, c = (self.V[self.F[:, k]] for k in range(3))
+        n = np.cross(b - a, c - a)
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+
+    @cached_property
+    def face_areas(self) -> np.ndarray:
+        """(m,) float64 triangle areas."""
+        a, b, c = (self.V[self.F[:, k]] for k in range(3))
+        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+    @cached_property
+    def vertex_normals(self) -> np.ndarray:
+        """(n, 3) float64 area-weighted unit vertex normals."""
+        a, b, c = (self.V[self.F[:, k]] for k in range(3))
+        fn = np.cross(b - a, c - a)  # length = 2 * area: area weighting for free
+        N = np.zeros_like(self.V)
+        for k in range(3):
+            np.add.at(N, self.F[:, k], fn)
+        ln = np.linalg.norm(N, axis=1, keepdims=True)
+        return np.divide(N, ln, out=np.zeros_like(N), where=ln > 0)
+
+    @cached_property
+    def vertex_areas(self) -> np.ndarray:
+        """(n,) float64 barycentric (one third of adjacent face areas) vertex areas."""
+        A = np.zeros(self.n_vertices)
+        for k in range(3):
+            np.add.at(A, self.F[:, k], self.face_areas / 3.0)
+        return A
+
+    @cached_property
+    def mean_edge_length(self) -> float:
+        e = np.concatenate([self.V[self.F[:, k]] - self.V[self.F[:, (k + 1) % 3]] for k in range(3)])
+        return float(np.linalg.norm(e, axis=1).mean())
+
+    @cached_property
+    def boundary_edge_count(self) -> int:
+        e = np.sort(np.concatenate([self.F[:, [0, 1]], self.F[:, [1, 2]], self.F[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(e, axis=0, return_counts=True)
+        return int((counts == 1).sum())
+
+    @property
+    def is_closed(self) -> bool:
+        return self.boundary_edge_count == 0
+
+    @cached_property
+    def _scene(self):
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        tm = o3d.t.geometry.TriangleMesh()
+        tm.vertex.positions = o3d.core.Tensor(self.V.astype(np.float32))
+        tm.triangle.indices = o3d.core.Tensor(self.F.astype(np.int32))
+        scene.add_triangles(tm)
+        return scene
+
+    def closest_points(self, P) -> Attachment:
+        """Attach points to their closest surface points.
+
+        Parameters
+        ----------
+        P : (m, 3) float64
+            Query points.
+
+        Returns
+        -------
+        Attachment
+            Triangle, barycentric coordinates, location (recomputed in float64 from the
+            barycentric coordinates, so it lies exactly on the float64 surface) and unit normal.
+
+        Notes
+        -----
+        open3d answers in float32; the barycentric coordinates it returns are then clipped to the
+        triangle and renormalized, which moves an attachment by at most float32 round-off.
+        """
+        import open3d as o3d
+
+        P = as_points(P, "points")
+        if P.shape[0] == 0:
+            z = np.zeros((0, 3))
+            return Attachment(np.zeros(0, np.int64), z, z, z)
+        res = self._scene.compute_closest_points(o3d.core.Tensor(P.astype(np.float32)))
+        face = res["primitive_ids"].numpy().astype(np.int64)
+        uv = res["primitive_uvs"].numpy().astype(np.float64)
+        # open3d's (u, v) weight vertices 1 and 2; vertex 0 gets 1 - u - v.
+        bary = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+        np.clip(bary, 0.0, 1.0, out=bary)
+        bary /= bary.sum(axis=1, keepdims=True)
+        tri = self.V[self.F[face]]  # (m, 3, 3)
+        pts = np.einsum("mk,mkj->mj", bary, tri)
+        return Attachment(face, bary, pts, self.face_normals[face])
+
+    def interpolation_matrix(self, att: Attachment) -> sp.csr_matrix:
+        """``H : (m, n)`` barycentric interpolation matrix of an attachment (eq. 10)."""
+        return barycentric_matrix(self.F, att.face, att.bary, self.n_vertices)
+
+    def distances(self, P) -> np.ndarray:
+        """Unsigned distances ``(m,)`` from points to the surface (float64 recomputation)."""
+        att = self.closest_points(P)
+        return np.linalg.norm(as_points(P) - att.points, axis=1)

@@ -1,0 +1,175 @@
+"""Templates: the initial surface an estimator deforms, sized and placed from the data.
+
+* ``sphere``: an icosphere around the data (closed objects seen from all round);
+* ``plane``: a triangulated grid patch on the data's best-fit plane (one-sided data);
+* a mesh file or ``(V, F)``: used as given (vertex order kept);
+* ``auto``: ``sphere`` when the data surround their centroid, else ``plane``.
+
+Resolution follows the data density unless set: about one vertex per ``points_per_vertex`` data
+points, clamped to a sensible range.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+from .surface import TriMesh
+from .validate import as_points
+
+__all__ = ["make_template", "sphere_template", "plane_template", "icosphere", "grid_patch", "surrounds"]
+
+#: Default data points per template vertex when the resolution follows the data.
+POINTS_PER_VERTEX = 8.0
+
+
+def icosphere(subdivisions: int, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Icosphere with ``10 * 4**subdivisions + 2`` vertices (deterministic order).
+
+    Returns
+    -------
+    V : (n, 3) float64
+    F : (m, 3) int64, counter-clockwise seen from outside.
+    """
+    if subdivisions < 0 or subdivisions > 9:
+        raise InputError(f"subdivisions: expected 0..9, got {subdivisions}")
+    t = (1.0 + 5**0.5) / 2.0
+    V = np.array(
+        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+         [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float
+    )
+    F = np.array(
+        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], np.int64
+    )
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    for _ in range(subdivisions):
+        # Midpoint subdivision: one new vertex per unique edge, numbered by first appearance.
+        e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        key = np.sort(e, axis=1)
+        uniq, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = inv.reshape(3, -1).T + V.shape[0]
+        mid = V[uniq[:, 0]] + V[uniq[:, 1]]
+        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+        V = np.vstack([V, mid])
+        a, b, c = F.T
+        ab, bc, ca = inv.T
+        F = np.vstack([np.column_stack([a, ab, ca]), np.column_stack([b, bc, ab]),
+                       np.column_stack([c, ca, bc]), np.column_stack([ab, bc, ca])])
+    return V * float(radius) + np.asarray(center, float), F.astype(np.int64)
+
+
+def grid_patch(nx: int, ny: int, origin, axis_u, axis_v) -> tuple[np.ndarray, np.ndarray]:
+    """A triangulated ``nx x ny`` grid ``origin + i * axis_u + j * axis_v`` (C order: j fastest).
+
+    Vertex ``k = i * ny + j``; every grid cell is split along its (i, j)-(i+1, j+1) diagonal.
+    """
+    if nx < 2 or ny < 2:
+        raise InputError(f"grid_patch: expected nx, ny >= 2, got {nx}, {ny}")
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    V = (np.asarray(origin, float)[None, :] + i.reshape(-1, 1) * np.asarray(axis_u, float)
+         + j.reshape(-1, 1) * np.asarray(axis_v, float))
+    k = (i[:-1, :-1] * ny + j[:-1, :-1]).ravel()
+    F = np.vstack([np.column_stack([k, k + ny, k + ny + 1]), np.column_stack([k, k + ny + 1, k + 1])])
+    return V, F.astype(np.int64)
+
+
+def surrounds(points, origins=None, *, bins: int = 12, coverage: float = 0.6) -> bool:
+    """Whether the data surround their centroid (seen from all round).
+
+    The directions from the centroid to the points (or to the sensor origins when given) are
+    binned on the sphere; the data surround the object when at least ``coverage`` of the
+    equal-area bins are occupied (a one-sided scan covers at most about half).
+    """
+    P = as_points(points, allow_empty=False)
+    c = np.median(P, axis=0)
+    D = (np.asarray(origins, float) if origins is not None and len(origins) >= 3 else P) - c
+    D = D[np.linalg.norm(D, axis=1) > 0]
+    if D.shape[0] < 4:
+        return False
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    # Equal-area bins: uniform in z = cos(theta) and in azimuth.
+    zi = np.clip(((D[:, 2] + 1) / 2 * bins).astype(int), 0, bins - 1)
+    ai = np.clip(((np.arctan2(D[:, 1], D[:, 0]) + np.pi) / (2 * np.pi) * 2 * bins).astype(int), 0, 2 * bins - 1)
+    occupied = np.unique(zi * 2 * bins + ai).size
+    if origins is not None and len(origins) >= 3:
+        # Few sensor origins cannot fill many bins: ask for spread instead (resultant length).
+        return float(np.linalg.norm(D.mean(axis=0))) < 0.5
+    return occupied >= coverage * 2 * bins * bins
+
+
+def _target_vertices(n_points: int, resolution) -> int:
+    if resolution is None:
+        return int(np.clip(n_points / POINTS_PER_VERTEX, 642, 163842))
+    r = float(resolution)
+    if r <= 0:
+        raise InputError(f"resolution: expected a positive vertex count or spacing, got {resolution}")
+    return -1 if r < 1.0 else int(r)  # r < 1 means a spacing in metres; handled by the caller
+
+
+def sphere_template(points, resolution=None) -> TriMesh:
+    """An icosphere enclosing the data (centre: bounding-box centre; radius: 1.05 x the farthest point).
+
+    ``resolution``: target vertex count (>= 1) or target edge length in metres (< 1).
+    """
+    P = as_points(points, allow_empty=False)
+    c = 0.5 * (P.min(axis=0) + P.max(axis=0))
+    radius = 1.05 * float(np.linalg.norm(P - c, axis=1).max())
+    if radius <= 0:
+        raise InputError("points: all points coincide; cannot size a template")
+    target = _target_vertices(P.shape[0], resolution)
+    if target < 0:  # a spacing: an icosphere level-k edge is about 1.1 * R / 2**k
+        k = int(np.ceil(np.log2(max(1.1 * radius / float(resolution), 1.0))))
+    else:
+        k = int(np.ceil(np.log((max(target, 12) - 2) / 10.0) / np.log(4.0)))
+    V, F = icosphere(int(np.clip(k, 1, 8)), radius, c)
+    return TriMesh(V, F)
+
+
+def plane_template(points, resolution=None, margin: float = 0.05) -> TriMesh:
+    """A grid patch on the best-fit plane of the data, covering them with ``margin`` on each side.
+
+    The patch's normal points towards +z of the principal frame; use it for one-sided data.
+    """
+    P = as_points(points, allow_empty=False)
+    c = P.mean(axis=0)
+    _, _, Vt = np.linalg.svd(P - c, full_matrices=False)
+    u, v = Vt[0], Vt[1]
+    q = (P - c) @ np.column_stack([u, v])
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    ext = hi - lo
+    if ext.min() <= 0:
+        raise InputError("points: the data are collinear; cannot place a plane template")
+    lo -= margin * ext
+    ext = ext * (1 + 2 * margin)
+    target = _target_vertices(P.shape[0], resolution)
+    if target < 0:
+        h = float(resolution)
+    else:
+        h = float(np.sqrt(ext[0] * ext[1] / max(target, 4)))
+    nx = max(int(np.ceil(ext[0] / h)) + 1, 2)
+    ny = max(int(np.ceil(ext[1] / h)) + 1, 2)
+    origin = c + lo[0] * u + lo[1] * v
+    V, F = grid_patch(nx, ny, origin, u * ext[0] / (nx - 1), v * ext[1] / (ny - 1))
+    return TriMesh(V, F)
+
+
+def make_template(kind, points, *, resolution=None, origins=None) -> TriMesh:
+    """Template by name (``'auto'``, ``'sphere'``, ``'plane'``), from a mesh file path, or ``(V, F)``."""
+    if isinstance(kind, TriMesh):
+        return kind
+    if isinstance(kind, tuple) and len(kind) == 2:
+        return TriMesh(*kind)
+    if kind == "auto":
+        kind = "sphere" if surrounds(points, origins) else "plane"
+    if kind == "sphere":
+        return sphere_template(points, resolution)
+    if kind == "plane":
+        return plane_template(points, resolution)
+    if isinstance(kind, str) or hasattr(kind, "__fspath__"):
+        from .io import read_mesh
+
+        V, F = read_mesh(kind)
+        return TriMesh(V, F)
+    raise InputError(f"template: expected 'auto', 'sphere', 'plane', a mesh path or (V, F), got {kind!r}")

@@ -1,0 +1,111 @@
+"""Static fit (eqs. 12, 30-31): accuracy on known shapes, monotone energy, invariances."""
+
+import numpy as np
+import pytest
+
+from surfkf.errors import InputError
+from surfkf.fit import WARMUP, fit_surface
+from surfkf.measurements import point_to_plane_terms, spring_terms
+from surfkf.surface import TriMesh
+from surfkf.templates import icosphere, make_template, surrounds
+
+
+def _sphere_points(m, radius=0.1, sigma=5e-4, seed=0):
+    rng = np.random.default_rng(seed)
+    d = rng.standard_normal((m, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d * (radius + sigma * rng.standard_normal((m, 1))) + np.array([0.3, -0.2, 1.0])
+
+
+def test_closest_points_lie_on_surface_and_H_reproduces_them():
+    V, F = icosphere(3, 0.1)
+    mesh = TriMesh(V, F)
+    P = _sphere_points(500, 0.12, 0.0) - np.array([0.3, -0.2, 1.0])
+    att = mesh.closest_points(P)
+    H = mesh.interpolation_matrix(att)
+    assert np.allclose(H @ mesh.V, att.points, atol=1e-12)
+    assert np.allclose(H.sum(axis=1), 1.0)
+    # Every attachment is no farther than any vertex (float32 queries: 1e-6 slack).
+    dv = np.linalg.norm(P[:, None, :] - mesh.V[None], axis=2).min(axis=1)
+    assert np.all(np.linalg.norm(P - att.points, axis=1) <= dv + 1e-6)
+
+
+def test_point_to_plane_ignores_tangential_displacement_spring_does_not():
+    """A data point slid along a flat surface exerts no tangential force in the slippery limit."""
+    from surfkf.templates import grid_patch
+
+    V, F = grid_patch(11, 11, [0, 0, 0], [0.01, 0, 0], [0, 0.01, 0])
+    mesh = TriMesh(V, F)
+    p = np.array([[0.05, 0.05, 0.002]])
+    att = mesh.closest_points(p)
+    moved = p + np.array([[0.003, -0.002, 0.0]])
+    # Same attachment, data moved tangentially: point-to-plane residual unchanged ...
+    a = point_to_plane_terms(mesh, p, 1e-3, att)
+    b = point_to_plane_terms(mesh, moved, 1e-3, att)
+    assert np.allclose(a.r, b.r)
+    # ... while the fixed spring's residual changes by the tangential displacement.
+    s1 = spring_terms(mesh, p, 1e-3, att)
+    s2 = spring_terms(mesh, moved, 1e-3, att)
+    assert np.linalg.norm(s2.r - s1.r) == pytest.approx(np.hypot(0.003, 0.002), rel=1e-9)
+    # The fixed spring energy bounds the point-to-plane energy from above.
+    assert s2.energy() >= b.energy()
+
+
+def test_fit_sphere_data_accurate_and_energy_monotone():
+    P = _sphere_points(20000, sigma=5e-4)
+    res = fit_surface(P, sigma=5e-4, template="sphere", resolution=2562)
+    c = np.array([0.3, -0.2, 1.0])
+    r = np.linalg.norm(res.V - c, axis=1)
+    # Vertex radii: unbiased and averaged well below the point noise.
+    assert abs(r.mean() - 0.1) < 1e-4
+    assert r.std() < 2.5e-4
+    E = np.asarray(res.energy)
+    assert np.all(np.diff(E[WARMUP:]) <= 1e-9 * np.abs(E[WARMUP:-1]))
+    assert res.converged
+    assert res.mesh.n_vertices == 2562 and res.mesh.is_closed
+
+
+def test_fit_independent_of_point_order_and_precision():
+    P = _sphere_points(6000, sigma=5e-4, seed=2)
+    a = fit_surface(P, sigma=5e-4, template="sphere", resolution=642)
+    perm = np.random.default_rng(0).permutation(P.shape[0])
+    b = fit_surface(P[perm], sigma=5e-4, template="sphere", resolution=642)
+    c = fit_surface(P.astype(np.float32), sigma=5e-4, template="sphere", resolution=642)
+    assert np.abs(a.V - b.V).max() < 1e-6
+    # float32 input rounds the data by ~1e-8 m; the answer must agree to well below sigma.
+    assert np.abs(a.V - c.V).max() < 1e-5
+
+
+def test_fit_plane_template_noisy_plane():
+    rng = np.random.default_rng(5)
+    m = 20000
+    q = rng.random((m, 2)) * 0.2
+    z = 0.05 + 0.1 * q[:, 0] - 0.2 * q[:, 1]
+    P = np.column_stack([q, z + 1e-3 * rng.standard_normal(m)])
+    assert not surrounds(P)
+    res = fit_surface(P, sigma=1e-3, template="auto")
+    inside = (res.V[:, 0] > 0.01) & (res.V[:, 0] < 0.19) & (res.V[:, 1] > 0.01) & (res.V[:, 1] < 0.19)
+    err = res.V[inside, 2] - (0.05 + 0.1 * res.V[inside, 0] - 0.2 * res.V[inside, 1])
+    # ~8 points per vertex with sigma 1 mm: vertex error well under sigma.
+    assert np.sqrt(np.mean(err**2)) < 4e-4
+    assert not res.mesh.is_closed
+
+
+def test_template_auto_chooses_sphere_for_all_round_data():
+    P = _sphere_points(3000)
+    assert surrounds(P)
+    t = make_template("auto", P)
+    assert t.is_closed
+
+
+def test_fit_rejects_bad_input():
+    with pytest.raises(InputError, match="NaN"):
+        fit_surface(np.full((10, 3), np.nan))
+    with pytest.raises(InputError, match="shape"):
+        fit_surface(np.zeros((10, 2)))
+    with pytest.raises(InputError, match="sigma"):
+        fit_surface(_sphere_points(100), sigma=-1.0)
+    with pytest.raises(InputError, match="measurement"):
+        fit_surface(_sphere_points(100), measurement="glue")
+    with pytest.raises(InputError, match="prior"):
+        fit_surface(_sphere_points(100), prior="rubber")

@@ -1,0 +1,157 @@
+"""MAP solves (eqs. 12-13): multigrid against direct references, hierarchy reuse, eq. 11 regimes."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from surfkf.errors import ConvergenceError, InputError
+from surfkf.grid_energy import grid_coordinates, grid_interpolation, membrane_energy_grid, thin_plate_energy_grid
+from surfkf.solve import DirectSolver, MapSolver, map_estimate, map_system, spd_solve
+
+
+def _problem(n=96, order=1, lam=1e-3, frac=0.2, seed=0):
+    rng = np.random.default_rng(seed)
+    shape = (n, n)
+    h = 1.0 / (n - 1)
+    K = (membrane_energy_grid if order == 1 else thin_plate_energy_grid)(shape, spacing=h) * lam
+    m = int(frac * n * n)
+    pts = rng.random((m, 2))
+    H = grid_interpolation(shape, pts, spacing=h)
+    d = np.sin(3 * pts[:, 0]) * np.cos(2 * pts[:, 1]) + 0.01 * rng.standard_normal(m)
+    return K, H, d, grid_coordinates(shape, h), rng
+
+
+@pytest.mark.parametrize("order,method", [(1, "rs"), (2, "sa"), (1, "sa")])
+def test_multigrid_matches_direct(order, method):
+    K, H, d, X, _ = _problem(order=order)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    ref = spd_solve(A, b)
+    x, info = MapSolver(A, method=method, order=order, coordinates=X, rtol=1e-10).solve(b)
+    assert info.converged and info.method == method
+    assert np.linalg.norm(x - ref) <= 1e-7 * np.linalg.norm(ref)
+    # CG on a good hierarchy: a few dozen iterations at most on this size.
+    assert 0 < info.iterations < 60
+    assert info.final_residual < 1e-9
+
+
+def test_thin_plate_needs_near_null_space():
+    """Smoothed aggregation with B = {1, x, y} beats the constant-only near-null space."""
+    K, H, d, X, _ = _problem(n=96, order=2, lam=1e-2, frac=0.05)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    good = MapSolver(A, method="sa", coordinates=X, rtol=1e-8).solve(b)[1]
+    poor = MapSolver(A, method="sa", near_null_space=np.ones(A.shape[0]), rtol=1e-8).solve(b)[1]
+    assert good.converged
+    assert good.iterations < poor.iterations
+
+
+def test_update_reuses_hierarchy_and_stays_exact():
+    K, H, d, X, rng = _problem(order=2)
+    m = H.shape[0]
+    A1, b1 = map_system(K, H, np.ones(m), d)
+    s = MapSolver(A1, method="sa", coordinates=X, rtol=1e-10)
+    x1, _ = s.solve(b1)
+    P_before = [lvl.P for lvl in s.ml.levels[:-1]]
+    # New data term: different stiffnesses and data, same unknowns.
+    w2 = rng.uniform(0.5, 4.0, m)
+    A2, b2 = map_system(K, H, w2, d + 0.05)
+    s.update(A2)
+    assert all(a is b for a, b in zip(P_before, [lvl.P for lvl in s.ml.levels[:-1]]))
+    x2, info2 = s.solve(b2, x0=x1)
+    fresh = MapSolver(A2, method="sa", coordinates=X, rtol=1e-10).solve(b2)[1]
+    assert np.linalg.norm(x2 - spd_solve(A2, b2)) <= 1e-7 * np.linalg.norm(x2)
+    assert info2.iterations <= 2 * fresh.iterations + 2
+
+
+def test_multiple_columns_and_warm_start():
+    K, H, d, X, _ = _problem(order=1)
+    D = np.column_stack([d, 2 * d, -d])
+    A, B = map_system(K, H, np.ones(H.shape[0]), D)
+    s = MapSolver(A, method="rs", rtol=1e-10)
+    Xs, info = s.solve(B)
+    assert Xs.shape == B.shape
+    assert np.allclose(Xs[:, 1], 2 * Xs[:, 0], rtol=1e-6, atol=1e-9)
+    _, warm = s.solve(B, x0=Xs)
+    assert warm.iterations <= 3
+
+
+def test_interpolation_with_few_data_least_squares_with_many():
+    """Paper after eq. (11): the same equations interpolate sparse data and least-squares fit dense data."""
+    n = 40
+    h = 1.0 / (n - 1)
+    K = membrane_energy_grid((n,), spacing=h) * 1e-6
+    rng = np.random.default_rng(3)
+    # Few data, at nodes: reproduced (interpolated) almost exactly.
+    idx = np.array([3, 17, 30])
+    H = sp.csr_matrix((np.ones(3), (np.arange(3), idx)), shape=(3, n))
+    d = np.array([0.3, -1.0, 2.0])
+    u, _ = map_estimate(K, H, np.full(3, 1e6), d, method="direct")
+    assert np.allclose(H @ u, d, atol=1e-6)
+    # In between, the membrane interpolates linearly.
+    assert np.allclose(u[3:18], np.linspace(0.3, -1.0, 15), atol=1e-5)
+    # Many data: the least-squares solution (H^T H)^-1 H^T d as the prior vanishes.
+    m = 2000
+    x = rng.random(m)
+    H = grid_interpolation((n,), x[:, None], spacing=h)
+    d = 1.0 + 2.0 * x + 0.1 * rng.standard_normal(m)
+    u, _ = map_estimate(K * 1e-6, H, np.ones(m), d, method="direct")
+    ls = np.linalg.lstsq(H.toarray(), d, rcond=None)[0]
+    assert np.allclose(u, ls, atol=1e-6)
+
+
+def test_noisy_plane_error_falls_with_data():
+    """RMS error of a fitted plane (height field) falls like 1/sqrt(m).
+
+    The prior weight grows with m so the smoothing (effective degrees of freedom) stays fixed
+    while the data information grows: the error then falls at the parametric rate.
+    """
+    n = 33
+    h = 1.0 / (n - 1)
+    K0 = thin_plate_energy_grid((n, n), spacing=h) * 1e-2
+    rng = np.random.default_rng(7)
+    truth = lambda p: 0.2 + 0.5 * p[:, 0] - 0.3 * p[:, 1]  # noqa: E731 - affine: no prior bias
+    X = grid_coordinates((n, n), h)
+    errs = []
+    ms = [2000, 8000, 32000]
+    for m in ms:
+        e = []
+        for rep in range(3):
+            p = rng.random((m, 2))
+            d = truth(p) + 0.05 * rng.standard_normal(m)
+            u, _ = map_estimate(K0 * (m / 2000), grid_interpolation((n, n), p, spacing=h), np.full(m, 400.0), d, method="direct")
+            e.append(np.sqrt(np.mean((u - truth(X)) ** 2)))
+        errs.append(np.mean(e))
+    slope = np.polyfit(np.log(ms), np.log(errs), 1)[0]
+    assert -0.7 < slope < -0.35, (errs, slope)
+
+
+def test_rest_shape_without_data_is_the_solution():
+    n = 20
+    K = membrane_energy_grid((n, n)) + sp.eye(n * n) * 1e-3
+    rest = np.random.default_rng(0).random(n * n)
+    H = sp.csr_matrix((0, n * n))
+    A, b = map_system(K, H, np.zeros(0), np.zeros(0), rest=rest)
+    assert np.allclose(spd_solve(A, b), rest)
+
+
+def test_bad_inputs_raise_typed_errors():
+    K = membrane_energy_grid((5, 5))
+    H = sp.eye(25, format="csr")
+    with pytest.raises(InputError, match="square"):
+        MapSolver(sp.csr_matrix(np.ones((3, 4))))
+    with pytest.raises(InputError, match="scipy.sparse"):
+        MapSolver(np.eye(3))
+    with pytest.raises(InputError, match="method"):
+        MapSolver(K + H, method="magic")
+    with pytest.raises(InputError, match="d"):
+        map_system(K, H, np.ones(25), np.full(25, np.nan))
+    with pytest.raises(InputError, match="Rinv"):
+        map_system(K, H, -np.ones(25), np.ones(25))
+    with pytest.raises(InputError, match="b"):
+        DirectSolver(K + H).solve(np.ones(7))
+
+
+def test_strict_raises_when_not_converged():
+    K, H, d, X, _ = _problem(n=64, order=2, lam=1.0, frac=0.01)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    with pytest.raises(ConvergenceError, match="rtol"):
+        MapSolver(A, method="rs", rtol=1e-14, maxiter=2, strict=True).solve(b)
