@@ -1,4 +1,4 @@
-"""Finite-difference stiffness matrices of deformable models on regular grids (Appendix A).
+r"""Finite-difference stiffness matrices of deformable models on regular grids (Appendix A).
 
 A grid of ``shape = (n_1, ..., n_p)`` nodes discretizes a parametric domain of dimension ``p``
 (``p = 1``: curves/snakes, ``p = 2``: surfaces, ``p = 3``: volumes).  Nodes are numbered in C order,
@@ -6,8 +6,8 @@ like ``numpy.ravel``: node ``(i_1, ..., i_p)`` has index ``numpy.ravel_multi_ind
 
 The order-``m`` term of the generalized deformable model, eq. (32),
 
-.. math::  E_m(u) = \\sum_{|j|=m} \\frac{m!}{j_1! \\cdots j_p!} \\int_\\Omega w_j(x)
-           \\left| \\frac{\\partial^m u}{\\partial x_1^{j_1} \\cdots \\partial x_p^{j_p}} \\right|^2 dx,
+.. math::  E_m(u) = \sum_{|j|=m} \frac{m!}{j_1! \cdots j_p!} \int_\Omega w_j(x)
+           \left| \frac{\partial^m u}{\partial x_1^{j_1} \cdots \partial x_p^{j_p}} \right|^2 dx,
 
 is discretized as ``E_m(u) ~ u^T K u``, so that with the conventional factor of eq. (8) the
 discrete energy ``1/2 u^T K u`` approximates ``1/2 E_m(u)``.  Every mixed derivative is the
@@ -17,9 +17,10 @@ staggered grid where that derivative lives).
 
 Boundaries.  On an open axis only stencils that fit entirely inside the grid are used, which gives
 the natural (free) boundary conditions of the continuum energy.  A periodic axis wraps around
-(a closed snake is ``p = 1`` with ``periodic=True``).  With open axes the quadrature of each term
-misses (or adds) boundary strips about half a stencil wide, so energies converge like ``O(h)``; on
-periodic axes they converge like ``O(h^2)``.
+(a closed snake is ``p = 1`` with ``periodic=True``).  With open axes the quadrature of a term
+misses (or, along axes it does not differentiate, adds) boundary strips about half a stencil wide,
+so energies converge like ``O(h)``; on periodic grids, and where the stencils tile the domain
+exactly (the ``p = 1`` membrane), they converge like ``O(h^2)``.
 
 Weights and anchors.  ``w_j`` is sampled at nodes.  Each stencil reads the weight at its *anchor*
 node: per axis, the node at ``floor`` of the stencil centre.  A first difference between ``i`` and
@@ -81,6 +82,8 @@ __all__ = [
 
 # Points this many cell widths outside an open axis are clamped onto it (round-off of x = o + i h).
 _DOMAIN_TOL = 1e-9
+# Rows per block when the offset table is transposed into CSR rows (bounds the temporaries).
+_CHUNK_ROWS = 1 << 16
 
 
 # --------------------------------------------------------------------------------------------
@@ -218,19 +221,17 @@ def _weights_by_index(weights, shape, order: int, name: str) -> dict[tuple[int, 
     if not isinstance(weights, Mapping):
         w = _node_weight(weights, shape, name)
         return {j: w for j in keys}
-    got = set()
-    for j in weights:
-        jt = tuple(j) if isinstance(j, (tuple, list)) else j
-        if not (isinstance(jt, tuple) and len(jt) == len(shape) and all(_is_int(c) and c >= 0 for c in jt) and sum(jt) == order):
+    norm = {}
+    for j, v in weights.items():
+        if not (isinstance(j, tuple) and len(j) == len(shape) and all(_is_int(c) and c >= 0 for c in j) and sum(j) == order):
             raise InputError(
                 f"{name}: keys must be multi-indices of {len(shape)} non-negative ints summing to {order} "
                 f"(e.g. {keys[0]}), got {j!r}"
             )
-        got.add(tuple(int(c) for c in jt))
-    missing = [j for j in keys if j not in got]
+        norm[tuple(int(c) for c in j)] = v
+    missing = [j for j in keys if j not in norm]
     if missing:
         raise InputError(f"{name}: weight mapping for order {order} lacks multi-indices {missing} (needs all of {keys})")
-    norm = {tuple(int(c) for c in j): v for j, v in weights.items()}
     return {j: _node_weight(norm[j], shape, f"{name}[{j}]") for j in keys}
 
 
@@ -271,25 +272,28 @@ def _anchor_slices(j, shape, periodic):
     return tuple(out)
 
 
-def _shift(A: np.ndarray, offset, periodic) -> np.ndarray:
-    """``B[i + offset] = A[i]``: wrap on periodic axes, zero fill on open ones.
+def _shift_into(out: np.ndarray, A: np.ndarray, offset, periodic) -> np.ndarray:
+    """``out[i + offset] = A[i]``: wrap on periodic axes, zero fill on open ones; returns ``out``.
 
     Only zeros fall off open axes, because anchors whose stencil would leave the grid carry zero.
+    Writing into a reused buffer matters at 2048^2: a fresh 32 MB temporary per stencil point is
+    a fresh mmap, and its page faults cost more than the arithmetic.
     """
-    per_axes = [k for k, per in enumerate(periodic) if per and offset[k]]
-    if per_axes:
-        A = np.roll(A, [int(offset[k]) for k in per_axes], axis=per_axes)
-    open_axes = [k for k, per in enumerate(periodic) if not per and offset[k]]
-    if not open_axes:
-        return A  # callers only read the result
-    B = np.zeros_like(A)
-    dst, src = [slice(None)] * A.ndim, [slice(None)] * A.ndim
-    for k in open_axes:
-        o = int(offset[k])
-        dst[k] = slice(o, None) if o > 0 else slice(None, o)
-        src[k] = slice(None, -o) if o > 0 else slice(-o, None)
-    B[tuple(dst)] = A[tuple(src)]
-    return B
+    pieces = []
+    for o, n, per in zip(offset, A.shape, periodic):
+        o = int(o)
+        if per:
+            o %= n
+            pieces.append([(slice(0, n - o), slice(o, n))] + ([(slice(n - o, n), slice(0, o))] if o else []))
+        elif o >= 0:
+            pieces.append([(slice(0, n - o), slice(o, n))])
+        else:
+            pieces.append([(slice(-o, n), slice(0, n + o))])
+    if any(int(o) and not per for o, per in zip(offset, periodic)):
+        out.fill(0.0)
+    for combo in itertools.product(*pieces):
+        out[tuple(d for _, d in combo)] = A[tuple(s for s, _ in combo)]
+    return out
 
 
 def _assemble(shape, spacing, periodic, terms) -> sp.csr_matrix:
@@ -298,7 +302,8 @@ def _assemble(shape, spacing, periodic, terms) -> sp.csr_matrix:
     K is accumulated by *offset*: ``diag[c][i]`` holds ``K[i, i + delta_c]`` for node ``i``.  A
     stencil with points ``o_s, o_t`` (relative to its anchor ``a``) adds ``c_s c_t w[a]`` to
     ``K[a + o_s, a + o_t]``, i.e. a shifted copy of the anchor weights lands in ``diag[o_t - o_s]``.
-    Rows are then read off the transposed ``(N, n_offsets)`` table: no scatter, no sort.
+    Rows are then read off the transposed ``(N, n_offsets)`` table: no scatter, and a sort only
+    where periodic axes wrap.
     """
     p = len(shape)
     n_nodes = prod(shape)
@@ -317,42 +322,53 @@ def _assemble(shape, spacing, periodic, terms) -> sp.csr_matrix:
     n_off = len(deltas)
 
     diag = np.zeros((n_off,) + tuple(shape))
+    A, shifted, scaled = np.empty(shape), np.empty(shape), np.empty(shape)
     for j, coef, w, offsets, coeffs in stencils:
-        A = np.zeros(shape)
+        A.fill(0.0)
         sl = _anchor_slices(j, shape, periodic)
         A[sl] = coef * vol * (w[sl] if isinstance(w, np.ndarray) else w)
         for o_s, c_s in zip(offsets, coeffs):
-            shifted = _shift(A, o_s, periodic)
+            _shift_into(shifted, A, o_s, periodic)
             for o_t, c_t in zip(offsets, coeffs):
-                diag[slot[tuple(int(x) for x in o_t - o_s)]] += (c_s * c_t) * shifted
-    table = np.ascontiguousarray(diag.reshape(n_off, n_nodes).T)
-    del diag
+                np.multiply(shifted, c_s * c_t, out=scaled)
+                diag[slot[tuple(int(x) for x in o_t - o_s)]] += scaled
 
+    # Per axis k: target index (n_k, n_off) of every offset and whether it stays in the grid.
     D = np.array(deltas, dtype=np.int64).reshape(n_off, p)
-    idx_dtype = np.int32 if n_nodes * n_off < np.iinfo(np.int32).max else np.int64
-    cols = np.zeros(tuple(shape) + (n_off,), dtype=idx_dtype)
-    valid = None
-    for k, (n, per) in enumerate(zip(shape, periodic)):
-        t = np.arange(n)[:, None] + D[None, :, k]  # (n, n_off) target index along axis k
-        view = [1] * p + [n_off]
-        view[k] = n
-        if not per:
-            ok = ((t >= 0) & (t < n)).reshape(view)
-            valid = ok if valid is None else valid & ok
-        cols += ((t % n) * strides[k]).astype(idx_dtype).reshape(view)
-    cols = cols.reshape(n_nodes, n_off)
-    if valid is None:
-        indptr = np.arange(0, (n_nodes + 1) * n_off, n_off, dtype=np.int64)
-        vals, indices = table.ravel(), cols.ravel()
-    else:
-        valid = np.broadcast_to(valid, tuple(shape) + (n_off,)).reshape(n_nodes, n_off)
-        indptr = np.zeros(n_nodes + 1, dtype=np.int64)
-        np.cumsum(valid.sum(axis=1), out=indptr[1:])
-        vals, indices = table[valid], cols[valid]
-    del table, cols
-    if indptr[-1] < np.iinfo(np.int32).max:
-        indptr = indptr.astype(np.int32)
-        indices = indices.astype(np.int32, copy=False)
+    target = [np.arange(n)[:, None] + D[None, :, k] for k, n in enumerate(shape)]
+    inside = [np.ones_like(t, dtype=bool) if per else (t >= 0) & (t < n) for t, n, per in zip(target, shape, periodic)]
+    nnz = int(sum(prod(int(ok[:, c].sum()) for ok in inside) for c in range(n_off)))
+    idx_dtype = np.int32 if max(nnz, n_nodes) < np.iinfo(np.int32).max else np.int64
+    vals = np.empty(nnz)
+    indices = np.empty(nnz, dtype=idx_dtype)
+    indptr = np.zeros(n_nodes + 1, dtype=idx_dtype)
+    # Transpose diag into CSR rows a block of axis-0 slabs at a time: the (rows, n_off) temporaries
+    # stay small and are reused instead of being fresh multi-hundred-MB arrays.
+    slabs = max(1, _CHUNK_ROWS // strides[0])
+    at = 0
+    for s0 in range(0, shape[0], slabs):
+        s1 = min(shape[0], s0 + slabs)
+        sub = (s1 - s0,) + tuple(shape[1:])
+        rows = prod(sub)
+        table = diag[:, s0:s1].reshape(n_off, rows).T
+        cols = np.zeros(sub + (n_off,), dtype=idx_dtype)
+        valid = np.ones(sub + (n_off,), dtype=bool)
+        for k, n in enumerate(shape):
+            view = [1] * p + [n_off]
+            view[k] = sub[k]
+            part = slice(s0, s1) if k == 0 else slice(None)
+            cols += ((target[k][part] % n) * strides[k]).astype(idx_dtype).reshape(view)
+            valid &= inside[k][part].reshape(view)
+        valid = valid.reshape(rows, n_off)
+        cnt = valid.sum(axis=1)
+        r0 = s0 * strides[0]
+        np.cumsum(cnt, out=indptr[r0 + 1 : r0 + rows + 1])
+        indptr[r0 + 1 : r0 + rows + 1] += at
+        m = int(cnt.sum())
+        vals[at : at + m] = table[valid]
+        indices[at : at + m] = cols.reshape(rows, n_off)[valid]
+        at += m
+    del diag
     K = sp.csr_matrix((vals, indices, indptr), shape=(n_nodes, n_nodes))
     if any(periodic):
         # Wrapped columns are out of order, and on short periodic axes two offsets can reach the
@@ -398,10 +414,10 @@ def grid_stiffness(shape, order: int, *, spacing=1.0, periodic=False, weights=No
     Returns
     -------
     K : (N, N) scipy.sparse.csr_matrix of float64
-        Symmetric positive semi-definite.  Its null space contains the polynomials of total
-        degree ``< order`` (only the constants on a grid with any periodic axis, for which
-        non-constant polynomials are not periodic).  The sparsity pattern depends only on
-        ``shape``, ``order`` and ``periodic``.
+        Exactly symmetric, positive semi-definite.  With uniform positive weights its null space
+        is the polynomials of total degree ``< order`` in the open coordinates (constant along
+        periodic axes); e.g. affine fields for the open thin plate, constants only on a torus.
+        The sparsity pattern depends only on ``shape``, ``order`` and ``periodic``.
 
     Raises
     ------

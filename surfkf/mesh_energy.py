@@ -27,7 +27,7 @@ References
 Szeliski & Terzopoulos, Appendix A, eqs. (32)-(34).
 Pinkall & Polthier 1993 (cotangent formula); Meyer, Desbrun, Schroeder & Barr 2003 (mixed
 Voronoi areas); Stein, Grinspun, Wardetzky & Jacobson 2018, "Natural boundary conditions for
-smoothing in geometry processing" (mixed-FEM Hessian energy).
+smoothing in geometry processing" (why the thin plate on open meshes must not be the bilaplacian).
 """
 
 from __future__ import annotations
@@ -108,6 +108,7 @@ class _Geometry:
         self.dblA = np.where(self.ok, dblA, 0.0)
         self.N = np.where(self.ok[:, None], N, 0.0)
         self._inv_dblA = np.where(self.ok, 1.0 / np.where(self.ok, dblA, 1.0), 0.0)
+        self._cot = None
 
     @property
     def area(self) -> np.ndarray:
@@ -115,9 +116,11 @@ class _Geometry:
 
     def cot(self) -> np.ndarray:
         """``cot[:, a]``: cotangent of the angle at corner ``a`` (0 on degenerate faces)."""
-        # The angle at a lies between the edges opposite a+1 and a+2: cot = -<E_b, E_c> / (2A).
-        dots = -np.einsum("fax,fax->fa", self.E[:, _NEXT], self.E[:, _PREV])
-        return dots * self._inv_dblA[:, None]
+        if self._cot is None:
+            # The angle at a lies between the edges opposite a+1 and a+2: cot = -<E_b, E_c> / (2A).
+            dots = -np.einsum("fax,fax->fa", self.E[:, _NEXT], self.E[:, _PREV])
+            self._cot = dots * self._inv_dblA[:, None]
+        return self._cot
 
     def hat_gradients(self) -> np.ndarray:
         """``g[f, a]``: gradient of corner ``a``'s hat function on face ``f``, ``(m, 3, 3)``."""
@@ -139,8 +142,9 @@ class _Geometry:
 
     def vertex_sum(self, values: np.ndarray) -> np.ndarray:
         """Sum per-face ``(m,)`` or per-corner ``(m, 3)`` values onto the vertices, ``(n,)``."""
-        vals = np.broadcast_to(values.reshape(self.m, -1), (self.m, 3))
-        return np.bincount(self.F.ravel(), weights=vals.ravel(), minlength=self.n)
+        vals = np.broadcast_to(values if values.ndim == 2 else values[:, None], (self.m, 3))
+        # float64 even when there are no faces (bincount would return int64 then).
+        return np.bincount(self.F.ravel(), weights=vals.ravel(), minlength=self.n).astype(np.float64, copy=False)
 
 
 def _edge_multiplicity(F: np.ndarray) -> np.ndarray:
@@ -160,16 +164,43 @@ def _edge_multiplicity(F: np.ndarray) -> np.ndarray:
     return count.reshape(m, 3)
 
 
+def _has_boundary(F: np.ndarray) -> bool:
+    """Whether some edge is used by exactly one face (cheaper than :func:`_edge_multiplicity`)."""
+    if F.shape[0] == 0:
+        return False
+    a, b = F.ravel(), F[:, _NEXT].ravel()
+    key = np.sort(np.minimum(a, b) * (int(F.max()) + 1) + np.maximum(a, b))
+    single = np.ones(key.size, dtype=bool)
+    same = key[1:] == key[:-1]
+    single[1:] &= ~same
+    single[:-1] &= ~same
+    return bool(single.any())
+
+
 def _symmetric_csr(K) -> sp.csr_matrix:
+    """``(K + K^T) / 2`` as csr with sorted indices: exactly symmetric (a + b == b + a in IEEE)."""
     K = sp.csr_matrix(K)
-    K = (K + K.T.tocsr()) * 0.5  # a + b == b + a in IEEE arithmetic: exactly symmetric
-    K = sp.csr_matrix(K)
+    K.sum_duplicates()
     K.sort_indices()
-    return K
+    KT = K.T.tocsr()
+    KT.sort_indices()
+    if np.array_equal(K.indptr, KT.indptr) and np.array_equal(K.indices, KT.indices):
+        # Same (symmetric) pattern: average the data arrays directly, no sparse addition.
+        return sp.csr_matrix(((K.data + KT.data) * 0.5, K.indices, K.indptr), shape=K.shape)
+    S = sp.csr_matrix((K + KT) * 0.5)
+    S.sort_indices()
+    return S
+
+
+def _scale_rows(A: sp.csr_matrix, s: np.ndarray) -> sp.csr_matrix:
+    """``diag(s) @ A`` without a sparse product."""
+    A = sp.csr_matrix(A, copy=True)
+    A.data *= np.repeat(s, np.diff(A.indptr))
+    return A
 
 
 def _weights(weights, n: int, m: int, weights_at: str, name: str = "weights"):
-    """Normalise ``weights`` to ``(location, array)`` with location in {"scalar", "faces", "vertices"}."""
+    """Normalise ``weights`` to ``(location, array)``, location in {"scalar", "faces", "vertices"}."""
     if weights_at not in _WEIGHT_LOCATIONS:
         raise InputError(f"weights_at: expected one of {_WEIGHT_LOCATIONS}, got {weights_at!r}")
     if weights is None:
@@ -177,90 +208,82 @@ def _weights(weights, n: int, m: int, weights_at: str, name: str = "weights"):
     try:
         w = np.array(weights, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
-        raise InputError(f"{name}: expected None, a number or a numeric array, got {type(weights).__name__} ({exc})") from None
+        raise InputError(
+            f"{name}: expected None, a number or a numeric array, got {type(weights).__name__} ({exc})"
+        ) from None
     if w.ndim == 0:
-        loc = "scalar"
-        w = w.reshape(1)
+        loc, w = "scalar", w.reshape(1)
     elif w.ndim == 1:
-        if weights_at == "faces":
-            want = m
-        elif weights_at == "vertices":
-            want = n
-        elif w.shape[0] == m == n:
+        if weights_at == "auto" and w.shape[0] == m == n:
             raise InputError(
                 f"{name}: length {n} matches both the vertex and the face count; "
                 "pass weights_at='faces' or weights_at='vertices'"
             )
+        if weights_at == "auto":
+            loc = "faces" if w.shape[0] == m else "vertices" if w.shape[0] == n else None
         else:
-            want = m if w.shape[0] == m else n
-        if w.shape[0] != want or (weights_at == "auto" and w.shape[0] not in (m, n)):
-            raise InputError(
-                f"{name}: expected a scalar, shape ({m},) per face or ({n},) per vertex, got shape {w.shape}"
-                + ("" if weights_at == "auto" else f" (weights_at={weights_at!r})")
-            )
-        loc = "faces" if want == m else "vertices"
+            loc = weights_at if w.shape[0] == (m if weights_at == "faces" else n) else None
+        if loc is None:
+            where = {"auto": f"({m},) per face or ({n},) per vertex", "faces": f"({m},) per face",
+                     "vertices": f"({n},) per vertex"}[weights_at]
+            raise InputError(f"{name}: expected a scalar or shape {where}, got shape {w.shape}")
     else:
         raise InputError(f"{name}: expected a scalar or a 1-D array, got shape {w.shape}")
     if not np.isfinite(w).all() or (w < 0).any():
-        raise InputError(f"{name}: every weight must be finite and >= 0 (min {np.nanmin(w)!r})")
+        bad = np.flatnonzero(~np.isfinite(w) | (w < 0))
+        raise InputError(
+            f"{name}: every weight must be finite and >= 0; {bad.size} are not "
+            f"(first: index {int(bad[0])} = {w[bad[0]]!r})"
+        )
     return loc, w
 
 
-def _face_weights(weights, V, F, weights_at) -> np.ndarray:
+def _face_weights(weights, geo: _Geometry, weights_at: str) -> np.ndarray:
     """Per-face weights ``(m,)``; per-vertex weights are averaged over each face's corners."""
-    n, m = V.shape[0], F.shape[0]
-    loc, w = _weights(weights, n, m, weights_at)
+    loc, w = _weights(weights, geo.n, geo.m, weights_at)
     if loc == "scalar":
-        return np.full(m, w[0])
+        return np.full(geo.m, w[0])
     if loc == "vertices":
-        return w[F].mean(axis=1)
+        return w[geo.F].mean(axis=1)
     return w
 
 
-def _vertex_weights(weights, V, F, dblA, weights_at) -> np.ndarray:
+def _vertex_weights(loc: str, w: np.ndarray, geo: _Geometry, active: np.ndarray) -> np.ndarray:
     """Per-vertex weights ``(n,)`` for energies whose stencils are centred on vertices.
 
-    Per-face weights become the area-weighted *harmonic* mean over each vertex's faces (stiffnesses
-    in series): smooth weights are barely changed, but a vertex touching any face of weight 0 gets
-    weight 0, so a band of zero-weight faces cuts every stencil that straddles it.
+    Per-face weights become the area-weighted *harmonic* mean over each vertex's ``active``
+    faces (stiffnesses in series), and 0 if any active face has weight 0: smooth weights barely
+    change, while a band of zero-weight faces cuts every stencil that straddles it.
     """
-    n, m = V.shape[0], F.shape[0]
-    loc, w = _weights(weights, n, m, weights_at)
     if loc == "scalar":
-        return np.full(n, w[0])
+        return np.full(geo.n, w[0])
     if loc == "vertices":
         return w
-    cut = np.bincount(F[w == 0].ravel(), minlength=n) > 0
-    area = _vertex_incidence_sum(F, dblA, n)
-    inv = _vertex_incidence_sum(F, np.where(w > 0, dblA / np.where(w > 0, w, 1.0), 0.0), n)
+    wa = np.where(active, w, 1.0)
+    cut = np.bincount(geo.F[active & (w == 0)].ravel(), minlength=geo.n) > 0
+    dblA = np.where(active, geo.dblA, 0.0)
+    area = geo.vertex_sum(dblA)
+    inv = geo.vertex_sum(np.where(wa > 0, dblA / np.where(wa > 0, wa, 1.0), 0.0))
     out = np.where(inv > 0, area / np.where(inv > 0, inv, 1.0), 0.0)
     out[cut] = 0.0
     return out
 
 
-def _tangent_frames(V: np.ndarray, F: np.ndarray, N: np.ndarray) -> np.ndarray:
-    """Orthonormal tangent bases ``T : (n, 3, 2)`` of each vertex's (area-weighted) tangent plane.
+def _tangent_frames(geo: _Geometry) -> np.ndarray:
+    """Orthonormal bases ``T : (n, 3, 2)`` of each vertex's tangent plane.
 
     The plane normal is the dominant eigenvector of ``sum_f A_f n_f n_f^T`` over the vertex's
-    faces, which ignores face orientation (scans are not always consistently oriented).  On a flat
-    mesh the frame spans exactly the mesh plane.
+    faces, which ignores face orientation (scanned meshes are not always consistently oriented).
+    On a flat mesh the frame spans exactly the mesh plane.
     """
-    n = V.shape[0]
-    dblA = np.linalg.norm(N, axis=1)
-    outer = np.einsum("fi,fj->fij", N, N) / np.where(dblA > 0, dblA, 1.0)[:, None, None]
-    C = np.zeros((n, 3, 3))
-    for a in range(3):
-        _scatter_add33(C, F[:, a], outer)
+    nn = np.einsum("fi,fj->fij", geo.N, geo.N) * (0.5 * geo._inv_dblA)[:, None, None]  # A n n^T
+    C = np.empty((geo.n, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            # bincount instead of np.add.at: the latter is very slow on millions of rows.
+            C[:, i, j] = C[:, j, i] = geo.vertex_sum(nn[:, i, j])
     _, vecs = np.linalg.eigh(C)  # ascending eigenvalues: the two smallest span the tangent plane
     return vecs[:, :, :2]
-
-
-def _scatter_add33(C: np.ndarray, idx: np.ndarray, vals: np.ndarray) -> None:
-    # np.add.at is slow on millions of rows; nine bincounts are not.
-    n = C.shape[0]
-    for i in range(3):
-        for j in range(3):
-            C[:, i, j] += np.bincount(idx, weights=vals[:, i, j], minlength=n)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -283,9 +306,7 @@ def face_areas(V, F) -> np.ndarray:
     A : (m,) float64
         Face areas; 0 for degenerate faces (see module notes).
     """
-    V, F = _mesh(V, F)
-    _, _, dblA, _ = _face_geometry(V, F)
-    return 0.5 * dblA
+    return _Geometry(*_mesh(V, F)).area
 
 
 def face_normals(V, F) -> np.ndarray:
@@ -296,9 +317,7 @@ def face_normals(V, F) -> np.ndarray:
     N : (m, 3) float64
         ``(V1 - V0) x (V2 - V0)`` normalised; the zero vector for degenerate faces.
     """
-    V, F = _mesh(V, F)
-    _, N, dblA, ok = _face_geometry(V, F)
-    return np.where(ok[:, None], N / np.where(ok, dblA, 1.0)[:, None], 0.0)
+    return _Geometry(*_mesh(V, F)).unit_normals()
 
 
 def vertex_normals(V, F) -> np.ndarray:
@@ -307,16 +326,13 @@ def vertex_normals(V, F) -> np.ndarray:
     Returns
     -------
     N : (n, 3) float64
-        ``normalize(sum_f area_f * n_f)`` over the faces of each vertex; the zero vector for
-        vertices used by no non-degenerate face (or whose face normals cancel exactly).
+        ``normalize(sum_f area_f * n_f)`` over the faces of each vertex; the zero vector for a
+        vertex used by no non-degenerate face (or whose face normals cancel exactly).
     """
-    V, F = _mesh(V, F)
-    n = V.shape[0]
-    _, N, _, ok = _face_geometry(V, F)
-    N = np.where(ok[:, None], N, 0.0)  # |N| = 2 A, so summing N is area weighting
-    S = np.column_stack([_vertex_incidence_sum(F, N[:, c], n) for c in range(3)])
-    norm = np.linalg.norm(S, axis=1)
-    return np.where(norm[:, None] > 0, S / np.where(norm > 0, norm, 1.0)[:, None], 0.0)
+    geo = _Geometry(*_mesh(V, F))
+    S = np.column_stack([geo.vertex_sum(geo.N[:, c]) for c in range(3)])  # |N| = 2A: area weights
+    norm = np.sqrt(np.einsum("vx,vx->v", S, S))
+    return S * np.where(norm > 0, 1.0 / np.where(norm > 0, norm, 1.0), 0.0)[:, None]
 
 
 def boundary_edges(F) -> np.ndarray:
@@ -330,16 +346,13 @@ def boundary_edges(F) -> np.ndarray:
     Returns
     -------
     E : (b, 2) int64
-        Boundary edges ``[i, j]`` in face order (face index, then corner), so for a consistently
-        oriented mesh they chain into loops.  Non-manifold edges (3 or more faces) are not
-        boundary.  Empty (0, 2) for a closed mesh.
+        Boundary edges ``[F[f, c], F[f, c+1]]`` in face order (face index, then corner), so on a
+        consistently oriented mesh they chain into loops.  Non-manifold edges (three or more
+        faces) are not boundary.  Shape (0, 2) for a closed mesh.
     """
     F = _faces_only(F)
-    E = F[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
-    if E.shape[0] == 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    _, inverse, counts = np.unique(np.sort(E, axis=1), axis=0, return_inverse=True, return_counts=True)
-    return E[counts[inverse.ravel()] == 1].copy()
+    on_boundary = _edge_multiplicity(F) == 1
+    return np.stack([F[on_boundary], F[:, _NEXT][on_boundary]], axis=1).reshape(-1, 2)
 
 
 def boundary_vertices(F) -> np.ndarray:
@@ -360,53 +373,20 @@ def gradient_operator(V, F) -> sp.csr_matrix:
     G : (3m, n) csr_matrix, float64
         ``(G @ u).reshape(3, m).T`` is the gradient of ``u`` on every face (a vector in the
         face's plane); rows ``[c*m, (c+1)*m)`` hold component ``c``.  Degenerate faces get zero
-        rows.  ``G.T @ diag(tile(area, 3)) @ G`` equals :func:`cotan_laplacian`.
+        rows.  ``G.T @ diags(tile(area, 3)) @ G`` equals :func:`cotan_laplacian`.
 
     Notes
     -----
     ``grad phi_a = n_f x e_a / (2 A_f)`` with ``e_a`` the edge opposite corner ``a``.
     """
-    V, F = _mesh(V, F)
-    n, m = V.shape[0], F.shape[0]
-    E, N, dblA, ok = _face_geometry(V, F)
-    g = _hat_gradients(E, N, dblA, ok)  # (m, 3 corners, 3 xyz)
-    rows = (np.arange(3)[None, None, :] * m + np.arange(m)[:, None, None]) + np.zeros((1, 3, 1), dtype=np.int64)
-    cols = np.broadcast_to(F[:, :, None], (m, 3, 3))
-    G = sp.csr_matrix((g.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * m, n))
+    geo = _Geometry(*_mesh(V, F))
+    m = geo.m
+    g = geo.hat_gradients()  # (m, 3 corners, 3 xyz)
+    rows = np.arange(3)[None, None, :] * m + np.arange(m)[:, None, None] + np.zeros((1, 3, 1), dtype=np.int64)
+    cols = np.broadcast_to(geo.F[:, :, None], (m, 3, 3))
+    G = sp.csr_matrix((g.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * m, geo.n))
     G.sum_duplicates()
     return G
-
-
-def _test_gradient_flux(F, E, N, dblA, ok, g) -> np.ndarray:
-    """``beta[f, a] = -A_f grad phi_a + 1/2 sum_{boundary edges e of f at a} |e| nu_e``, (m, 3, 3).
-
-    Summed over the faces of vertex k, ``beta . grad u_f`` is the integration by parts of
-    ``integral phi_k d_p d_q u`` *including* the boundary term (``nu_e``: outward conormal).  On a
-    flat mesh the sum of beta over a vertex star vanishes exactly (discrete divergence theorem),
-    which is why affine functions have zero weak Hessian at every vertex, boundary ones included.
-    """
-    m = F.shape[0]
-    area = 0.5 * dblA
-    beta = -area[:, None, None] * g
-    if m == 0:
-        return beta
-    Nhat = N * np.where(ok, 1.0 / np.where(ok, dblA, 1.0), 0.0)[:, None]
-    # Edge c runs F[:, c] -> F[:, c+1]; with counter-clockwise corners e x n points outwards.
-    E_dir = np.roll(E, -2, axis=1)  # E_dir[:, c] = V[F[:, c+1]] - V[F[:, c]]
-    half_flux = 0.5 * np.cross(E_dir, Nhat[:, None, :])
-    edge_keys = np.sort(F[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-    _, inverse, counts = np.unique(edge_keys, axis=0, return_inverse=True, return_counts=True)
-    on_boundary = (counts[inverse.ravel()] == 1).reshape(m, 3)
-    half_flux = np.where(on_boundary[:, :, None], half_flux, 0.0)
-    # Edge c touches corners c and c+1.
-    return beta + half_flux + np.roll(half_flux, 1, axis=1)
-
-
-def _hat_gradients(E, N, dblA, ok) -> np.ndarray:
-    """``g[f, a]`` = gradient of the hat function of corner ``a`` on face ``f``, ``(m, 3, 3)``."""
-    # n/(2A) x e_a = N x e_a / |N|^2 ; it points from edge e_a towards corner a with length 1/height.
-    scale = np.where(ok, 1.0 / np.where(ok, dblA, 1.0) ** 2, 0.0)
-    return np.cross(N[:, None, :], E) * scale[:, None, None]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -414,23 +394,22 @@ def _hat_gradients(E, N, dblA, ok) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
-def _cotan_assembly(V: np.ndarray, F: np.ndarray, face_scale: np.ndarray | None) -> sp.csr_matrix:
-    n = V.shape[0]
-    E, _, dblA, ok = _face_geometry(V, F)
-    keep = ok if face_scale is None else ok & (face_scale > 0)
-    half_cot = 0.5 * _cotangents(E[keep], dblA[keep], ok[keep])
+def _cotan_assembly(geo: _Geometry, face_scale: np.ndarray | None = None) -> sp.csr_matrix:
+    keep = geo.ok if face_scale is None else geo.ok & (face_scale > 0)
+    half_cot = 0.5 * geo.cot()[keep]
     if face_scale is not None:
         half_cot *= face_scale[keep, None]
-    Fk = F[keep]
-    # The corner-a cotangent weights the edge opposite a, i.e. (F[:, a+1], F[:, a+2]).
-    i = np.roll(Fk, -1, axis=1).ravel()
-    j = np.roll(Fk, -2, axis=1).ravel()
-    w = half_cot.ravel()
+    Fk = geo.F[keep]
+    # The cotangent at corner a weights the edge opposite a: (F[:, a+1], F[:, a+2]).
+    i, j, w = Fk[:, _NEXT].ravel(), Fk[:, _PREV].ravel(), half_cot.ravel()
+    n = geo.n
     diag = np.bincount(i, weights=w, minlength=n) + np.bincount(j, weights=w, minlength=n)
-    rows = np.concatenate([i, j, np.arange(n)])
-    cols = np.concatenate([j, i, np.arange(n)])
-    vals = np.concatenate([-w, -w, diag])
-    return _symmetric_csr(sp.coo_matrix((vals, (rows, cols)), shape=(n, n)))
+    # Assemble the strict upper triangle once and mirror it: exactly symmetric by construction.
+    U = sp.csr_matrix((-w, (np.minimum(i, j), np.maximum(i, j))), shape=(n, n))
+    U.sum_duplicates()
+    K = sp.csr_matrix(U + U.T.tocsr() + sp.diags(diag.astype(np.float64), format="csr"))
+    K.sort_indices()
+    return K
 
 
 def cotan_laplacian(V, F) -> sp.csr_matrix:
@@ -449,15 +428,14 @@ def cotan_laplacian(V, F) -> sp.csr_matrix:
         Symmetric positive semidefinite, ``L[i, j] = -1/2 (cot alpha_ij + cot beta_ij)`` for an
         edge ``ij`` and ``L[i, i] = -sum_j L[i, j]``, so that
         ``1/2 u^T L u = 1/2 * integral |grad u|^2`` over the piecewise-linear surface exactly.
-        Sign convention: ``L = -`` (weak Laplace-Beltrami operator); constants are in the null
-        space (of dimension = number of connected components, plus unused vertices).
+        Sign convention: ``L = -`` (weak Laplace-Beltrami operator).  Constants are in the null
+        space, whose dimension is the number of connected components (plus unused vertices).
 
     References
     ----------
-    Pinkall & Polthier 1993; the membrane term (m = 1) of the paper's (32).
+    Pinkall & Polthier 1993; the membrane term (q = 1) of the paper's (32).
     """
-    V, F = _mesh(V, F)
-    return _cotan_assembly(V, F, None)
+    return _cotan_assembly(_Geometry(*_mesh(V, F)))
 
 
 def mass_matrix(V, F, kind: str = "voronoi") -> sp.csr_matrix:
@@ -468,46 +446,29 @@ def mass_matrix(V, F, kind: str = "voronoi") -> sp.csr_matrix:
     V : (n, 3) float64
     F : (m, 3) int64
     kind : {"voronoi", "barycentric", "full"}
-        ``"voronoi"``: lumped mixed-Voronoi areas of Meyer et al. 2003 (the Voronoi cell of each
-        corner on non-obtuse faces; on an obtuse face A/2 to the obtuse corner, A/4 to the others).
+        ``"voronoi"``: lumped mixed-Voronoi areas of Meyer et al. 2003 (each corner's Voronoi
+        cell on non-obtuse faces; on an obtuse face A/2 to the obtuse corner, A/4 to the others).
         ``"barycentric"``: lumped, A/3 to each corner.
         ``"full"``: consistent linear-FEM mass, A/6 on the diagonal and A/12 off it.
 
     Returns
     -------
     M : (n, n) csr_matrix, float64
-        Symmetric positive semidefinite, ``u^T M u ~ integral u^2``; every kind sums to the total
-        area.  The lumped kinds are diagonal and positive for every vertex of a non-degenerate
-        face (zero for vertices no such face uses).
+        Symmetric positive semidefinite, ``u^T M u ~ integral u^2`` (exact for "full"); every kind
+        sums to the total area.  The lumped kinds are diagonal and positive for every vertex of a
+        non-degenerate face, zero for vertices no such face uses.
     """
     V, F = _mesh(V, F)
     if kind not in _MASS_KINDS:
         raise InputError(f"kind: expected one of {_MASS_KINDS}, got {kind!r}")
-    n = V.shape[0]
-    E, _, dblA, ok = _face_geometry(V, F)
-    area = 0.5 * dblA
+    geo = _Geometry(V, F)
     if kind == "full":
-        a = np.broadcast_to(area[:, None, None] / 12.0, (F.shape[0], 3, 3)) * (1.0 + np.eye(3))
-        rows = np.broadcast_to(F[:, :, None], a.shape)
-        cols = np.broadcast_to(F[:, None, :], a.shape)
-        return _symmetric_csr(sp.coo_matrix((a.ravel(), (rows.ravel(), cols.ravel())), shape=(n, n)))
-    if kind == "barycentric":
-        corner = np.repeat(area[:, None] / 3.0, 3, axis=1)
-    else:
-        corner = _mixed_voronoi_corner_areas(E, dblA, ok)
-    return sp.diags(_vertex_incidence_sum(F, corner, n), format="csr")
-
-
-def _mixed_voronoi_corner_areas(E, dblA, ok) -> np.ndarray:
-    cot = _cotangents(E, dblA, ok)
-    l2 = np.einsum("fax,fax->fa", E, E)
-    # Voronoi part of corner a: (|e_b|^2 cot_b + |e_c|^2 cot_c) / 8 (e_b, e_c: edges at a).
-    voronoi = (np.roll(l2, -1, axis=1) * np.roll(cot, -1, axis=1) + np.roll(l2, -2, axis=1) * np.roll(cot, -2, axis=1)) / 8.0
-    area = 0.5 * dblA
-    obtuse = cot < 0  # angle > 90 degrees
-    any_obtuse = obtuse.any(axis=1)
-    fallback = np.where(obtuse, area[:, None] / 2.0, area[:, None] / 4.0)
-    return np.where(any_obtuse[:, None], fallback, voronoi)
+        local = geo.area[:, None, None] / 12.0 * (1.0 + np.eye(3))
+        rows = np.broadcast_to(F[:, :, None], local.shape)
+        cols = np.broadcast_to(F[:, None, :], local.shape)
+        return _symmetric_csr(sp.coo_matrix((local.ravel(), (rows.ravel(), cols.ravel())), shape=(geo.n, geo.n)))
+    corner = geo.area[:, None] / 3.0 if kind == "barycentric" else geo.voronoi_corner_areas()
+    return sp.diags(geo.vertex_sum(corner), format="csr")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -523,26 +484,25 @@ def membrane_energy(V, F, weights=None, *, weights_at: str = "auto") -> sp.csr_m
     V : (n, 3) float64
     F : (m, 3) int64
     weights : None, float, (m,) or (n,) float64, optional
-        Tension ``w_1`` of (32); non-negative.  Per-face arrays are used as is; per-vertex arrays
-        are averaged over each face's three corners.  ``w = 0`` on a band of faces lets ``u``
-        jump across it (the two sides decouple).
+        Tension ``w_1`` of (32), non-negative (None = 1).  Per-face arrays are used as is;
+        per-vertex arrays are averaged over each face's three corners.  ``w = 0`` on a band of
+        faces lets ``u`` jump across it: the two sides decouple.
     weights_at : {"auto", "faces", "vertices"}
-        Where a 1-D ``weights`` lives; only needed when ``n == m`` makes the length ambiguous.
+        Where a 1-D ``weights`` lives; needed only when ``n == m`` makes its length ambiguous.
 
     Returns
     -------
     K : (n, n) csr_matrix, float64
         ``K = sum_f w_f area_f G_f^T G_f`` (``G_f``: face gradient), symmetric PSD, with
         ``1/2 u^T K u = 1/2 * integral w |grad u|^2`` exactly for piecewise-linear ``u``.
-        Constants are in the null space on every mesh.  Natural (free) boundary conditions.
+        Constants are in the null space on every mesh.  Boundary conditions are natural (free).
 
     References
     ----------
-    Paper eq. (32) with q = 1 (and (34), m = 1, for the Euler-Lagrange operator).
+    Paper eq. (32) with q = 1; its Euler-Lagrange operator is (34) with m = 1.
     """
-    V, F = _mesh(V, F)
-    w = _face_weights(weights, V, F, weights_at)
-    return _cotan_assembly(V, F, w)
+    geo = _Geometry(*_mesh(V, F))
+    return _cotan_assembly(geo, _face_weights(weights, geo, weights_at))
 
 
 def thin_plate_energy(V, F, weights=None, kind: str = "auto", *, weights_at: str = "auto") -> sp.csr_matrix:
@@ -553,83 +513,195 @@ def thin_plate_energy(V, F, weights=None, kind: str = "auto", *, weights_at: str
     V : (n, 3) float64
     F : (m, 3) int64
     weights : None, float, (n,) or (m,) float64, optional
-        Rigidity ``w_2`` of (32); non-negative.  Both discretisations below are sums of
-        vertex-centred stencils, so weights live on vertices: per-vertex arrays are used as is,
-        per-face arrays become the area-weighted harmonic mean over each vertex's faces (0 if any
-        of them is 0, so a band of zero-weight faces decouples the two sides).
+        Rigidity ``w_2`` of (32), non-negative (None = 1).  Both kinds are sums of vertex-centred
+        stencils ("molecules"), so weights act per vertex; per-vertex arrays are used as is.
+        Per-face arrays: ``"bilaplacian"`` gives each vertex the area-weighted harmonic mean of
+        its faces' weights, 0 if any of them is 0; ``"hessian"`` treats faces of weight 0 as
+        removed (its molecules never reach across them) and gives each vertex the harmonic mean
+        of its remaining faces.  Either way a band of zero-weight faces decouples its two sides.
+        With per-vertex weights, ``"hessian"`` also removes every face with a zero-weight corner.
     kind : {"auto", "bilaplacian", "hessian"}
-        ``"bilaplacian"``: ``K = L^T diag(w / M) L`` (``L`` cotan Laplacian, ``M`` lumped
-        mixed-Voronoi mass), i.e. ``u^T K u ~ integral w (Lap u)^2``.  On a closed surface this
-        is the right thin plate (for smooth ``w`` on a flat torus it equals ``integral |Hess u|^2``;
-        on a curved closed surface ``integral (Lap u)^2 = integral |Hess u|^2 + integral K_gauss |grad u|^2``).
-        Its null space is the constants (per component).  On a mesh with boundary it is *wrong*:
-        its boundary rows impose a zero-normal-derivative condition, so affine functions are
+        ``"bilaplacian"``: ``K = L diag(w / M) L`` (``L`` cotan Laplacian, ``M`` lumped
+        mixed-Voronoi mass), i.e. ``u^T K u ~ integral w (Lap u)^2``.  Right for closed surfaces:
+        there ``integral (Lap u)^2 = integral |Hess u|^2 + integral K_gauss |grad u|^2``, which is
+        the Hessian energy on flat closed domains (tori).  Null space: the constants.  *Not* for
+        meshes with boundary: its boundary rows carry the Neumann flux, so affine functions are
         penalised and the energy of a generic smooth ``u`` grows like 1/h under refinement.
-        ``"hessian"``: the mixed-FEM Hessian energy of Stein et al. 2018 with *natural (free)
-        boundary conditions*: ``u^T K u = sum_{k interior} (w_k / M_k) |H_k u|_F^2`` where
-        ``(H_k u)_{pq} = -sum_{f ni k} A_f (T_k^T grad phi_k)_p (T_k^T grad u)_q`` is the weak
-        (integrated) Hessian at vertex ``k`` in an orthonormal frame ``T_k`` of its tangent
-        plane, and boundary vertices carry no Hessian (their test functions would need the
-        boundary term of the integration by parts).  On a flat mesh, with or without boundary,
-        it is exactly Stein et al.'s energy and kills every affine function exactly; on the flat
-        triangulated square its null space is exactly {1, x, y}.  On curved meshes the tangent
-        projection makes ``H_k u / M_k`` approximate the covariant Hessian.  The energy misses
-        the boundary vertices' cells, an O(h) error near the boundary.
+
+        ``"hessian"``: a Hessian energy with natural (free) boundary conditions -- nothing is
+        imposed on the boundary, which is treated like the interior, so minimisers satisfy the
+        natural boundary conditions of ``integral w |Hess u|^2`` (the point of Stein et al. 2018):
+
+            u^T K u = sum_k w_k M_k |Hess_k u|_F^2,
+
+        ``M_k`` the mixed-Voronoi area and ``Hess_k u`` the Hessian of the least-squares
+        quadratic ``u_k + g.xi + xi^T H xi / 2`` through ``u_k`` fitted to the values on a patch
+        around ``k``, in coordinates ``xi`` of the vertex's tangent plane.  The patch is the
+        1-ring, grown to the 2- or 3-ring where that does not determine a quadratic well (low
+        valence, boundary and corner vertices).  The fit reproduces quadratics exactly, so on
+        any flat mesh, with or without boundary and however irregular, affine functions have
+        zero energy exactly and a quadratic's energy is exact; on a flat triangulated square the
+        null space is exactly {1, x, y}.  On curved surfaces it approximates the covariant
+        Hessian (on the unit sphere, ``u = z`` converges to ``integral |Hess z|^2 = 8 pi / 3``).
+        Measured: second-order convergence for smooth ``u`` on flat squares (regular and
+        jittered) and on spheres.  (The lumped-mass mixed FEM of Stein et al. kills affine
+        functions too, but with lumped mass its energy does not converge on irregular meshes.)
+        A vertex whose 3-ring still does not determine a quadratic carries no molecule.
+
         ``"auto"``: ``"bilaplacian"`` if the mesh has no boundary edge, else ``"hessian"``.
     weights_at : {"auto", "faces", "vertices"}
-        Where a 1-D ``weights`` lives; only needed when ``n == m``.
+        Where a 1-D ``weights`` lives; needed only when ``n == m``.
 
     Returns
     -------
     K : (n, n) csr_matrix, float64
-        Symmetric PSD with ``1/2 u^T K u ~ 1/2 * integral w |Hess u|_F^2``.
+        Symmetric PSD with ``1/2 u^T K u ~ 1/2 * integral w |Hess u|_F^2`` on flat domains.
 
     References
     ----------
-    Paper eq. (32) with q = 2 (multinomial weights give ``u_xx^2 + 2 u_xy^2 + u_yy^2``), (34).
-    Stein, Grinspun, Wardetzky & Jacobson 2018 (mixed FEM, natural boundary conditions).
+    Paper eq. (32) with q = 2 (its multinomial weights give ``u_xx^2 + 2 u_xy^2 + u_yy^2``), (34).
+    Stein, Grinspun, Wardetzky & Jacobson 2018 (natural boundary conditions for smoothing).
     """
     V, F = _mesh(V, F)
     if kind not in _THIN_PLATE_KINDS:
         raise InputError(f"kind: expected one of {_THIN_PLATE_KINDS}, got {kind!r}")
-    n = V.shape[0]
-    E, N, dblA, ok = _face_geometry(V, F)
-    w = _vertex_weights(weights, V, F, dblA, weights_at)
-    mass = _vertex_incidence_sum(F, _mixed_voronoi_corner_areas(E, dblA, ok), n)
+    geo = _Geometry(V, F)
+    loc, w = _weights(weights, geo.n, geo.m, weights_at)
     if kind == "auto":
-        kind = "bilaplacian" if F.shape[0] and boundary_edges(F).shape[0] == 0 else "hessian"
+        kind = "bilaplacian" if geo.m and not _has_boundary(F) else "hessian"
     if kind == "bilaplacian":
-        c = np.where(mass > 0, w / np.where(mass > 0, mass, 1.0), 0.0)
-        L = _cotan_assembly(V, F, None)
-        return _symmetric_csr(L.T @ (sp.diags(c) @ L))
-    c = np.where(mass > 0, w / np.where(mass > 0, mass, 1.0), 0.0)
-    H = _weak_hessian(V, F, E, N, dblA, ok, row_mask=c > 0)
-    Hs = sp.diags(np.repeat(np.sqrt(c), 4)) @ H
+        wv = _vertex_weights(loc, w, geo, np.ones(geo.m, dtype=bool))
+        mass = geo.vertex_sum(geo.voronoi_corner_areas())
+        c = np.where(mass > 0, wv / np.where(mass > 0, mass, 1.0), 0.0)
+        L = _cotan_assembly(geo)
+        return _symmetric_csr(_scale_rows(L, c).T @ L)  # L diag(c) L, L symmetric
+    if loc == "faces":
+        active = geo.ok & (w > 0)
+    elif loc == "vertices":
+        active = geo.ok & (w[F] > 0).all(axis=1)
+    else:
+        active = geo.ok & (w[0] > 0)
+    wv = _vertex_weights(loc, w, geo, active)
+    mass = geo.vertex_sum(np.where(active[:, None], geo.voronoi_corner_areas(), 0.0))
+    c = wv * mass
+    H = _fitted_hessian(V, geo, active, rows_wanted=c > 0)
+    Hs = _scale_rows(H, np.repeat(np.sqrt(c), 3))
     return _symmetric_csr(Hs.T @ Hs)
 
 
-def _weak_hessian(V, F, E, N, dblA, ok, row_mask) -> sp.csr_matrix:
-    """Weak Hessian ``H : (4n, n)``, row ``4k + 2p + q`` = entry ``(p, q)`` of the 2x2 weak
-    Hessian at vertex ``k`` in its tangent frame; only vertices with ``row_mask`` get rows."""
-    n = V.shape[0]
-    T = _tangent_frames(V, F, np.where(ok[:, None], N, 0.0))
-    g = _hat_gradients(E, N, dblA, ok)
-    beta = _test_gradient_flux(F, E, N, dblA, ok, g)
-    # Only (face, corner) pairs whose corner vertex carries a Hessian row are needed.
-    f_idx, a_idx = np.nonzero(ok[:, None] & row_mask[F])
-    k = F[f_idx, a_idx]
-    Tk = T[k]
-    # s[r, b, q] = T_k^T grad phi_b on face f, for the corner-a vertex k of pair r.
-    s = np.einsum("rxq,rbx->rbq", Tk, g[f_idx])
-    t = np.einsum("rxp,rx->rp", Tk, beta[f_idx, a_idx])
-    # (H_k u)_{pq} = sum_f (T^T beta_{f,k})_p (T^T grad u_f)_q, grad u_f = sum_b grad phi_b u_b.
-    vals = t[:, None, :, None] * s[:, :, None, :]  # (r, b, p, q)
-    rows = 4 * k[:, None, None, None] + 2 * np.arange(2)[None, None, :, None] + np.arange(2)[None, None, None, :]
-    rows = np.broadcast_to(rows, vals.shape)
-    cols = np.broadcast_to(F[f_idx][:, :, None, None], vals.shape)
-    idx = np.int32 if 4 * n < np.iinfo(np.int32).max else np.int64
-    H = sp.csr_matrix(
-        (vals.ravel(), (rows.ravel().astype(idx), cols.ravel().astype(idx))), shape=(4 * n, n)
-    )
+# Relative pivot (1 - R^2 of each design column on the previous ones) below which a patch does
+# not determine a quadratic well and is grown by one ring.
+_FIT_PIVOT_RTOL = 1e-4
+_FIT_MAX_RINGS = 3
+
+
+def _fitted_hessian(V: np.ndarray, geo: _Geometry, active: np.ndarray, rows_wanted: np.ndarray) -> sp.csr_matrix:
+    """Least-squares-fit Hessians ``H : (3n, n)``: rows ``3k + (0, 1, 2)`` give
+    ``(H_11, sqrt(2) H_12, H_22)`` at vertex ``k`` in its tangent frame (so the squared row norm
+    is the squared Frobenius norm); zero rows for vertices without a molecule."""
+    n = geo.n
+    T = _tangent_frames(geo)
+    Fa = geo.F[active]
+    i, j = Fa.ravel(), Fa[:, _NEXT].ravel()
+    A = sp.csr_matrix((np.ones(2 * i.size), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n))
+    pending = np.flatnonzero(rows_wanted)
+    patch = sp.csr_matrix((np.ones(pending.size), (np.arange(pending.size), pending)), shape=(pending.size, n))
+    rows, cols, vals = [], [], []
+    for ring in range(1, _FIT_MAX_RINGS + 1):
+        if pending.size == 0:
+            break
+        patch = sp.csr_matrix(patch @ A + patch)  # grow by one ring (through active faces only)
+        patch.sum_duplicates()
+        patch.data[:] = 1.0
+        done = np.zeros(pending.size, dtype=bool)
+        sizes = np.diff(patch.indptr)
+        for s in np.unique(sizes):
+            group = np.flatnonzero(sizes == s)
+            k = pending[group]
+            P = patch.indices[patch.indptr[group][:, None] + np.arange(s)]  # (b, s), self included
+            coef, pivot = _quadratic_fit_rows(V, T, k, P)
+            ok = pivot > (_FIT_PIVOT_RTOL if ring < _FIT_MAX_RINGS else 1e-10)
+            if not ok.any():
+                continue
+            done[group[ok]] = True
+            k, P, coef = k[ok], P[ok], coef[ok]
+            # coef (b, 3, s): Hessian entries as combinations of u_P - u_k.
+            for c in range(3):
+                r = 3 * k + c
+                rows += [np.repeat(r, s), r]
+                cols += [P.ravel(), k]
+                vals += [coef[:, c, :].ravel(), -coef[:, c, :].sum(axis=1)]
+        pending, patch = pending[~done], patch[~done]
+    if not rows:
+        return sp.csr_matrix((3 * n, n))
+    H = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * n, n))
     H.sum_duplicates()
     return H
+
+
+def _quadratic_fit_rows(V, T, k, P):
+    """Batched least-squares fit of ``u_P - u_k ~ g.xi + xi^T H xi / 2`` on patches ``P``.
+
+    Returns ``coef : (b, 3, s)`` with ``(H_11, sqrt(2) H_12, H_22) = coef @ (u_P - u_k)`` and the
+    smallest relative pivot ``(b,)`` of the normal equations (0: the patch determines no quadratic).
+    Works on per-column ``(b, s)`` arrays: far faster than einsum over tiny trailing axes.
+    """
+    d = V[P] - V[k][:, None, :]  # (b, s, 3)
+    Tk = T[k]
+    x = d[..., 0] * Tk[:, None, 0, 0] + d[..., 1] * Tk[:, None, 1, 0] + d[..., 2] * Tk[:, None, 2, 0]
+    y = d[..., 0] * Tk[:, None, 0, 1] + d[..., 1] * Tk[:, None, 1, 1] + d[..., 2] * Tk[:, None, 2, 1]
+    r2 = (x * x + y * y).max(axis=1)
+    r2 = np.where(r2 > 0, r2, 1.0)
+    inv_r = 1.0 / np.sqrt(r2)[:, None]
+    x, y = x * inv_r, y * inv_r  # scaled so the design is O(1)
+    D = [x, y, 0.5 * x * x, x * y, 0.5 * y * y]  # design columns; the self row is 0
+    G = [[None] * 5 for _ in range(5)]
+    for a in range(5):
+        for b in range(a, 5):
+            G[a][b] = G[b][a] = np.einsum("bs,bs->b", D[a], D[b])
+    L, dinv, pivot = _ldl(G)
+    coef = np.empty((k.size, 3, P.shape[1]))
+    for c in range(3):
+        X = _ldl_solve_unit(L, dinv, 2 + c)  # column 2 + c of G^-1: a Hessian coefficient
+        coef[:, c] = sum(X[a][:, None] * D[a] for a in range(5)) / r2[:, None]
+    coef[:, 1] *= np.sqrt(2.0)
+    return coef, pivot
+
+
+def _ldl(G):
+    """Unrolled LDL^T of a stack of small symmetric PSD matrices given entry-wise (``G[i][j]``
+    are ``(b,)`` arrays).  numpy's batched LAPACK costs microseconds per 5x5; this nanoseconds.
+
+    Returns the unit lower factor ``L[i][j]``, inverse pivots (0 where a pivot vanished, which
+    zeroes that unknown) and the smallest pivot ratio ``d_j / G_jj`` (0 where ``G`` is singular).
+    """
+    p = len(G)
+    L = [[None] * p for _ in range(p)]
+    d, dinv = [None] * p, [None] * p
+    ratio = np.ones_like(G[0][0])
+    for j in range(p):
+        gjj = G[j][j]
+        dj = gjj - sum((L[j][q] ** 2 * d[q] for q in range(j)), np.zeros_like(gjj))
+        good = (gjj > 0) & (dj > 1e-14 * gjj)
+        ratio = np.minimum(ratio, np.where(good, dj / np.where(good, gjj, 1.0), 0.0))
+        d[j] = np.where(good, dj, 0.0)
+        dinv[j] = np.where(good, 1.0 / np.where(good, dj, 1.0), 0.0)
+        for i in range(j + 1, p):
+            num = G[i][j] - sum((L[i][q] * L[j][q] * d[q] for q in range(j)), np.zeros_like(gjj))
+            L[i][j] = num * dinv[j]
+    return L, dinv, ratio
+
+
+def _ldl_solve_unit(L, dinv, c):
+    """Solve ``L D L^T x = e_c`` with the factors of :func:`_ldl`; ``x`` as a list of ``(b,)``."""
+    p = len(dinv)
+    zero = np.zeros_like(dinv[0])
+    y = [zero + (1.0 if i == c else 0.0) for i in range(p)]
+    for i in range(p):  # forward: L y = e_c
+        for q in range(i):
+            y[i] = y[i] - L[i][q] * y[q]
+    y = [y[i] * dinv[i] for i in range(p)]
+    for i in range(p - 1, -1, -1):  # backward: L^T x = D^-1 y
+        for q in range(i + 1, p):
+            y[i] = y[i] - L[q][i] * y[q]
+    return y

@@ -12,8 +12,9 @@ Conventions
   metres; the error across the ray is zero.
 
 The ray casting runs on ``open3d.t.geometry.RaycastingScene`` (float32), then every hit distance is
-recomputed in float64 against the plane of the triangle Embree reported, so noiseless returns lie on
-the mesh to ~1e-15 m (a plane at 0.7 m renders as 0.7 exactly).
+recomputed in float64 against the plane of the triangle Embree reported, so noiseless returns lie
+exactly on that triangle's plane (a plane at 0.7 m renders as 0.7 exactly) and within ~1e-10 m of
+the mesh where float32 picked a neighbour right at an edge.
 
 Files written by :func:`write_sequence` follow the manifest of ``surfkf fuse``::
 
@@ -633,6 +634,15 @@ class Frame:
     camera: Camera
     scan: DepthScan | None = None
 
+    def __post_init__(self):
+        t = self.time
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.integer, np.floating)) or not np.isfinite(t):
+            raise InputError(f"time: expected a finite number, got {t!r}")
+        object.__setattr__(self, "time", float(t))
+        _as_camera(self.camera)
+        if self.scan is not None and not isinstance(self.scan, DepthScan):
+            raise InputError(f"scan: expected DepthScan or None, got {type(self.scan).__name__}")
+
 
 @dataclass(frozen=True, eq=False)
 class Sequence:
@@ -824,19 +834,23 @@ def _png16_bytes(q: np.ndarray) -> bytes:
 
 
 def write_ground_truth(folder, sequence: Sequence) -> Path:
-    """Write ``ground_truth/mesh_###.ply`` per distinct time and ``ground_truth.json`` listing them.
+    """Write the ground-truth meshes of ``sequence`` and ``ground_truth.json`` listing them.
 
-    ``ground_truth.json`` is ``{"meshes": [{"time": t, "mesh": "ground_truth/mesh_000.ply"}, ...]}``;
-    all meshes share the faces and vertex order.
+    ``ground_truth.json`` is ``{"meshes": [{"time": t, "mesh": "ground_truth/mesh_000.ply"}, ...]}``
+    with one entry per distinct frame time; times with identical vertices share one file (a
+    static sequence writes a single mesh).  All meshes share the faces and vertex order.
     """
     if not isinstance(sequence, Sequence):
         raise InputError(f"sequence: expected Sequence, got {type(sequence).__name__}")
     folder = Path(folder)
     (folder / "ground_truth").mkdir(parents=True, exist_ok=True)
-    entries = []
-    for k, (t, V) in enumerate(zip(sequence.times, sequence.vertices)):
-        name = f"ground_truth/mesh_{k:03d}.ply"
-        write_ply(folder / name, V, sequence.F)
+    entries, files = [], []  # files: (vertices, name) of the meshes written so far
+    for t, V in zip(sequence.times, sequence.vertices):
+        name = next((n for W, n in files if np.array_equal(V, W)), None)
+        if name is None:
+            name = f"ground_truth/mesh_{len(files):03d}.ply"
+            write_ply(folder / name, V, sequence.F)
+            files.append((V, name))
         entries.append({"time": float(t), "mesh": name})
     out = folder / "ground_truth.json"
     _atomic_write(out, (json.dumps({"meshes": entries}, indent=1) + "\n").encode())
@@ -845,7 +859,7 @@ def write_ground_truth(folder, sequence: Sequence) -> Path:
 
 def write_sequence(folder, frames, *, kind: str = "points", sigma: float | None = None,
                    depth_scale: float = 10000.0, points_dtype="float64",
-                   ground_truth: Sequence | None = None) -> Path:
+                   ground_truth: Sequence | None = None, comment: str | None = None) -> Path:
     """Write frames as a ``surfkf fuse`` manifest folder and return the manifest's path.
 
     Parameters
@@ -854,15 +868,13 @@ def write_sequence(folder, frames, *, kind: str = "points", sigma: float | None 
         Created if missing; existing files of the same names are replaced (atomically, one by one).
     frames : sequence of Frame, or Sequence
         Frames with ``scan=None`` (or, for points, no returns) are written as ``"points": null``
-        (``"depth": null``).
+        with their pose and time (for ``kind='depth'`` too: the manifest has no empty depth frame).
     kind : {'points', 'depth'}
-        'points': ``scan_###.npy`` with the sensor-frame points ``(n, 3)``; when the scan's sigma model
-        is not constant, also ``sigma_###.npy`` with the per-point sigma, referenced as
-        ``"sigma_per_point"``.  'depth': 16-bit ``depth_###.png`` with ``"intrinsics"`` and
-        ``"depth_scale"``.
+        'points': ``scan_###.npy`` with the sensor-frame points ``(n, 3)``.  'depth': 16-bit
+        ``depth_###.png`` with ``"intrinsics"`` and ``"depth_scale"``.
     sigma : float, optional
         ``sensor.sigma`` of the manifest; by default the first scanned frame's nominal sigma.  Each
-        frame also gets its own ``"sigma"`` (the scan's nominal sigma).
+        scanned frame also gets its own ``"sigma"`` (the scan's nominal sigma).
     depth_scale : float
         Depth-image units per metre (10000: 0.1 mm steps, up to 6.5535 m).
     points_dtype : {'float64', 'float32'}
@@ -870,6 +882,15 @@ def write_sequence(folder, frames, *, kind: str = "points", sigma: float | None 
     ground_truth : Sequence, optional
         Also write its meshes (see :func:`write_ground_truth`).  Used automatically when ``frames``
         is a Sequence.
+    comment : str, optional
+        The manifest's ``"comment"``.
+
+    Notes
+    -----
+    When a scan's sigma model is not 'constant', its per-point sigma goes to ``sigma_###.npy``
+    (points kind) or ``sigma_###.npy`` of the ``(h, w)`` image (depth kind), listed in the sidecar
+    ``simulation.json`` as ``{"frames": [{"sigma_per_point": name or null}, ...]}``: the manifest
+    itself only holds the keys ``surfkf fuse`` accepts.
 
     Raises
     ------
@@ -895,45 +916,50 @@ def write_sequence(folder, frames, *, kind: str = "points", sigma: float | None 
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    entries = []
+    entries, side = [], []
     for k, fr in enumerate(frames):
-        entry = {}
+        entry, extra = {}, {"sigma_per_point": None}
         scan = fr.scan
         if kind == "points":
             ps = depth_scan_to_points(scan) if scan is not None else None
             if ps is None or ps.points.shape[0] == 0:
-                entry["points"] = None
+                entry["points"], scan = None, None
             else:
                 name = f"scan_{k:03d}.npy"
                 _atomic_write(folder / name, _npy_bytes(ps.points.astype(points_dtype)))
                 entry["points"] = name
                 if ps.sigma_model != "constant":
-                    sname = f"sigma_{k:03d}.npy"
-                    _atomic_write(folder / sname, _npy_bytes(ps.sigma))
-                    entry["sigma_per_point"] = sname
+                    extra["sigma_per_point"] = f"sigma_{k:03d}.npy"
+                    _atomic_write(folder / extra["sigma_per_point"], _npy_bytes(ps.sigma))
+        elif scan is None:
+            entry["points"] = None
         else:
-            if scan is None:
-                entry["depth"] = None
-            else:
-                q = np.rint(scan.depth * scale)
-                if q.max(initial=0) > 65535:
-                    raise InputError(
-                        f"frames[{k}]: depth {scan.depth.max():.4g} m exceeds the 16-bit range "
-                        f"{65535 / scale:.4g} m of depth_scale={scale}; lower depth_scale"
-                    )
-                name = f"depth_{k:03d}.png"
-                _atomic_write(folder / name, _png16_bytes(q))
-                entry["depth"] = name
+            q = np.rint(scan.depth * scale)
+            if q.max(initial=0) > 65535:
+                raise InputError(
+                    f"frames[{k}]: depth {scan.depth.max():.4g} m exceeds the 16-bit range "
+                    f"{65535 / scale:.4g} m of depth_scale={scale}; lower depth_scale"
+                )
+            name = f"depth_{k:03d}.png"
+            _atomic_write(folder / name, _png16_bytes(q))
+            entry["depth"] = name
             entry["intrinsics"] = fr.camera.intrinsics.to_dict()
             entry["depth_scale"] = scale
+            if scan.sigma_model != "constant":
+                extra["sigma_per_point"] = f"sigma_{k:03d}.npy"
+                _atomic_write(folder / extra["sigma_per_point"], _npy_bytes(scan.sigma))
         entry["pose"] = fr.camera.pose.tolist()
         entry["time"] = float(fr.time)
         if scan is not None:
             entry["sigma"] = float(scan.nominal_sigma) if scan.nominal_sigma > 0 else sigma
         entries.append(entry)
-    manifest = {"frames": entries, "sensor": {"sigma": sigma}}
+        side.append(extra)
+    manifest = {} if comment is None else {"comment": str(comment)}
+    manifest.update({"frames": entries, "sensor": {"sigma": sigma}})
     out = folder / "manifest.json"
     _atomic_write(out, (json.dumps(manifest, indent=1) + "\n").encode())
+    if any(e["sigma_per_point"] for e in side):
+        _atomic_write(folder / "simulation.json", (json.dumps({"frames": side}, indent=1) + "\n").encode())
     if ground_truth is not None:
         write_ground_truth(folder, ground_truth)
     return out

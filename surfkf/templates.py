@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
+from .shapes import icosphere
 from .surface import TriMesh
 from .validate import as_points
 
@@ -21,43 +22,6 @@ __all__ = ["make_template", "sphere_template", "plane_template", "icosphere", "g
 
 #: Default data points per template vertex when the resolution follows the data.
 POINTS_PER_VERTEX = 8.0
-
-
-def icosphere(subdivisions: int, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-    """Icosphere with ``10 * 4**subdivisions + 2`` vertices (deterministic order).
-
-    Returns
-    -------
-    V : (n, 3) float64
-    F : (m, 3) int64, counter-clockwise seen from outside.
-    """
-    if subdivisions < 0 or subdivisions > 9:
-        raise InputError(f"subdivisions: expected 0..9, got {subdivisions}")
-    t = (1.0 + 5**0.5) / 2.0
-    V = np.array(
-        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
-         [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float
-    )
-    F = np.array(
-        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], np.int64
-    )
-    V /= np.linalg.norm(V, axis=1, keepdims=True)
-    for _ in range(subdivisions):
-        # Midpoint subdivision: one new vertex per unique edge, numbered by first appearance.
-        e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        key = np.sort(e, axis=1)
-        uniq, inv = np.unique(key, axis=0, return_inverse=True)
-        inv = inv.reshape(3, -1).T + V.shape[0]
-        mid = V[uniq[:, 0]] + V[uniq[:, 1]]
-        mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-        V = np.vstack([V, mid])
-        a, b, c = F.T
-        ab, bc, ca = inv.T
-        F = np.vstack([np.column_stack([a, ab, ca]), np.column_stack([b, bc, ab]),
-                       np.column_stack([c, ca, bc]), np.column_stack([ab, bc, ca])])
-    return V * float(radius) + np.asarray(center, float), F.astype(np.int64)
 
 
 def grid_patch(nx: int, ny: int, origin, axis_u, axis_v) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +48,14 @@ def surrounds(points, origins=None, *, bins: int = 12, coverage: float = 0.6) ->
     """
     P = as_points(points, allow_empty=False)
     c = np.median(P, axis=0)
-    D = (np.asarray(origins, float) if origins is not None and len(origins) >= 3 else P) - c
+    if origins is not None:
+        O = np.asarray(origins, float).reshape(-1, 3)
+        # Origins inside the data (scan-frame origins, e.g. Stanford .conf poses) say nothing
+        # about where the sensor was: judge from the points then.
+        reach = np.linalg.norm(P - c, axis=1).max()
+        if len(O) < 3 or np.linalg.norm(O - c, axis=1).min() <= reach:
+            origins = None
+    D = (np.asarray(origins, float) if origins is not None else P) - c
     D = D[np.linalg.norm(D, axis=1) > 0]
     if D.shape[0] < 4:
         return False

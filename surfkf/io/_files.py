@@ -28,6 +28,7 @@ _PARSE_ERRORS = (
     MemoryError,
     OSError,
     SyntaxError,  # numpy's .npy header parser and Pillow's plugins raise it on garbage
+    NotImplementedError,  # zipfile on a corrupt "version needed" / compression field
 )
 
 

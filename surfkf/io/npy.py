@@ -39,8 +39,10 @@ def read_npy_stream(f: IO[bytes], available: int, where: str) -> np.ndarray:
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
         else:
             raise FormatError(f"{where}: unsupported .npy format version {version}")
-    except (ValueError, SyntaxError, TypeError, EOFError) as exc:
-        raise FormatError(f"{where}: not a valid .npy array ({exc})") from None
+    except FormatError:
+        raise
+    except Exception as exc:  # numpy's header parser raises many types on garbage (incl. TokenError)
+        raise FormatError(f"{where}: not a valid .npy array ({type(exc).__name__}: {exc})") from None
     if dtype.hasobject:
         raise FormatError(f"{where}: holds Python objects (dtype {dtype}); surfkf never unpickles data")
     count = math.prod(shape)

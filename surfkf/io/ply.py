@@ -305,7 +305,8 @@ def read_ply(path, elements: Iterable[str] | None = None) -> PlyData:
 def _typed(values: np.ndarray, ptype: str, where: str) -> np.ndarray:
     """float64 for float properties; int64 (checked integral and in range) for integer ones."""
     if ptype[0] == "f":
-        return np.ascontiguousarray(values, dtype=np.float64)
+        with np.errstate(invalid="ignore"):  # signalling NaNs in float32 data
+            return np.ascontiguousarray(values, dtype=np.float64)
     if values.dtype.kind == "f":
         info = np.iinfo(np.dtype(ptype))
         ok = np.isfinite(values) & (values == np.round(values)) & (values >= info.min) & (values <= info.max)

@@ -85,7 +85,10 @@ class MeshData:
 
 def _point_set(P, normals, source: Path, *, uv=None, meta=None) -> PointSet:
     """The single validation path of every point reader: (n,3) float64, non-finite rows dropped."""
-    P = np.asarray(P, dtype=np.float64)
+    with np.errstate(invalid="ignore"):  # widening a signalling-NaN float32 warns; it is dropped below
+        P = np.asarray(P, dtype=np.float64)
+        if normals is not None:
+            normals = np.asarray(normals, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
         raise FormatError(f"{source}: expected points of shape (n, 3), got {P.shape}")
     keep = np.isfinite(P).all(axis=1)
@@ -93,7 +96,7 @@ def _point_set(P, normals, source: Path, *, uv=None, meta=None) -> PointSet:
     sel = (lambda a: np.array(a[keep], dtype=a.dtype)) if n_drop else (lambda a: np.array(a, copy=True))
     P = sel(P).astype(np.float64, copy=False)
     if normals is not None:
-        normals = sel(np.asarray(normals, dtype=np.float64))
+        normals = sel(normals)
     if uv is not None:
         uv = sel(np.asarray(uv, dtype=np.int64))
     return PointSet(P, normals, n_drop, source, uv, dict(meta or {}))
@@ -286,7 +289,8 @@ def read_mesh_data(path) -> MeshData:
         props = {}
     else:
         raise FormatError(f"{p}: unsupported mesh extension {ext or '(none)'!r}; expected one of {MESH_EXTENSIONS}")
-    V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
+    with np.errstate(invalid="ignore"):
+        V = np.asarray(V, dtype=np.float64).reshape(-1, 3)
     bad = ~np.isfinite(V).all(axis=1)
     if bad.any():
         raise FormatError(f"{p}: {int(bad.sum())} vertices have NaN/inf coordinates (first: vertex {int(np.flatnonzero(bad)[0])})")

@@ -1,0 +1,251 @@
+"""Command-line interface: a thin shell over the Python API.
+
+Every failure the user can cause (missing or corrupt files, bad manifests, NaN poses, bad
+options) ends with one line ``surfkf: error: ...`` on stderr and exit code 2; an interrupted run
+exits with 130 after writing what it promised (checkpoints); an unexpected internal error prints
+one line and exits with 70 (set ``SURFKF_DEBUG=1`` to see the traceback).  Outputs are written
+atomically, so a failed run never damages earlier results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from .errors import InputError, SurfkfError
+
+__all__ = ["main", "build_parser"]
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+EXIT_INTERNAL = 70
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v >= 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return v
+
+
+def _outliers(text: str):
+    if text in ("auto", "off"):
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected auto, off or a fraction in (0, 1), got {text!r}") from None
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"expected a fraction in (0, 1), got {text!r}")
+    return v
+
+
+def _memory(text: str):
+    if text in ("rest", "sticky"):
+        return text
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected rest, sticky or a blend in [0, 1], got {text!r}") from None
+    if not 0 <= v <= 1:
+        raise argparse.ArgumentTypeError(f"expected a blend in [0, 1], got {text!r}")
+    return v
+
+
+def _resolution(text: str) -> float:
+    v = _positive_float(text)
+    if v >= 1 and v != int(v):
+        raise argparse.ArgumentTypeError(f"expected a vertex count (integer >= 1) or a spacing in metres (< 1), got {text!r}")
+    return int(v) if v >= 1 else v
+
+
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--template", default="auto",
+                   help="auto (closed sphere for all-round data, plane patch for one-sided), sphere, plane, "
+                        "or a mesh file (vertex order kept) [default: auto]")
+    p.add_argument("--resolution", type=_resolution, default=None,
+                   help="template vertex count (>= 1) or vertex spacing in metres (< 1) "
+                        "[default: follows the data density, ~8 points per vertex]")
+    p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate",
+                   help="smoothness energy (Appendix A) [default: thin-plate]")
+    p.add_argument("--smoothing", type=_positive_float, default=None,
+                   help="smoothing length in metres: the prior weight is set so that it balances the data at "
+                        "this wavelength [default: the template's mean edge length]")
+    p.add_argument("--sigma", type=_positive_float, default=None,
+                   help="range noise standard deviation in metres [default: the manifest's, else 0.001]")
+    p.add_argument("--measurement", choices=("spring", "slippery", "point-to-plane"), default=None,
+                   help="data attachment: fixed springs at the closest point, slippery springs (Appendix B, "
+                        "eq. 37) or their point-to-plane limit")
+    p.add_argument("--outliers", type=_outliers, default="auto",
+                   help="contaminated-Gaussian sensor (eq. 35): auto (epsilon estimated), off, or a fixed "
+                        "outlier fraction [default: auto]")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="surfkf",
+        description="Physically-based Bayesian surface reconstruction and Kalman fusion of range scans "
+                    "(Szeliski & Terzopoulos).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    pf = sub.add_parser("fit", help="fit one surface to point clouds already in one world frame",
+                        description="Fit a template surface to point clouds (MAP estimate, eq. 12) and write "
+                                    "it as a binary PLY with a per-vertex 'variance' property.")
+    pf.add_argument("inputs", nargs="+", metavar="INPUT",
+                    help="point files (.ply .pcd .xyz .txt .npy .npz), folders of them, a JSON manifest, "
+                         "or a Stanford .conf file")
+    pf.add_argument("-o", "--output", required=True, metavar="OUT.ply", help="output mesh")
+    pf.add_argument("--report", metavar="REPORT.json", default=None, help="also write fit statistics as JSON")
+    pf.add_argument("--max-iterations", type=int, default=60)
+    pf.add_argument("--no-variance", action="store_true", help="skip the posterior variance")
+    _add_model_options(pf)
+    pf.set_defaults(func=_cmd_fit)
+
+    try:
+        from .fuse_cli import add_fuse_parser, add_sample_parser
+    except ImportError:  # pragma: no cover - during development only
+        pass
+    else:
+        add_fuse_parser(sub, _add_model_options)
+        add_sample_parser(sub)
+    return parser
+
+
+class Progress:
+    """A one-line progress display with rate and ETA; silent when quiet or not on a terminal."""
+
+    def __init__(self, total: int, label: str, quiet: bool = False, stream=None):
+        self.total = max(int(total), 1)
+        self.label = label
+        self.stream = stream or sys.stderr
+        self.enabled = not quiet and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.t0 = time.perf_counter()
+        self.done = 0
+
+    def update(self, done: int, extra: str = "") -> None:
+        self.done = done
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        rate = done / el if el > 0 else 0.0
+        eta = (self.total - done) / rate if rate > 0 else float("nan")
+        width = 28
+        fill = int(width * done / self.total)
+        bar = "#" * fill + "-" * (width - fill)
+        self.stream.write(f"\r{self.label} [{bar}] {done}/{self.total} {rate:5.2f}/s ETA {eta:5.0f}s {extra}   ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _log(args, msg: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(msg, file=sys.stderr)
+
+
+def _cmd_fit(args) -> int:
+    import numpy as np
+
+    from .fit import fit_surface
+    from .fuse_cli import frame_points
+    from .io import load_sequence, write_json, write_mesh_ply
+
+    out = Path(args.output)
+    if not out.parent.exists():
+        raise InputError(f"{out}: output folder {out.parent} does not exist")
+    seq = load_sequence(args.inputs, default_sigma=args.sigma)
+    clouds, sigmas, origins = [], [], []
+    dropped = 0
+    for fr in seq:
+        Pw, nd = frame_points(fr)
+        dropped += nd
+        if Pw.shape[0] == 0:
+            continue
+        clouds.append(Pw)
+        s = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else 0.001)
+        sigmas.append(np.full(Pw.shape[0], s))
+        origins.append(fr.origin)
+    if not clouds:
+        raise InputError("no points in any input: nothing to fit")
+    if dropped:
+        print(f"surfkf: warning: dropped {dropped} points with NaN/inf coordinates", file=sys.stderr)
+    P = np.vstack(clouds)
+    s = np.concatenate(sigmas)
+    _log(args, f"surfkf fit: {P.shape[0]} points from {len(clouds)} scan(s)")
+    t0 = time.perf_counter()
+    res = fit_surface(
+        P, s, args.template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
+        measurement=args.measurement or "spring", outliers=args.outliers, origins=np.array(origins),
+        max_iterations=args.max_iterations,
+        callback=None if args.quiet else (lambda i, m, st: _log(
+            args, f"  iteration {i}: residual RMS {st['residual_rms'] * 1e3:.3f} mm, step {st['step_rms'] * 1e3:.3f} mm")),
+    )
+    props = {}
+    if not args.no_variance:
+        props["variance"] = res.normal_variance()
+    write_mesh_ply(out, res.V, res.F, props or None)
+    seconds = time.perf_counter() - t0
+    _log(args, f"surfkf fit: wrote {out} ({res.mesh.n_vertices} vertices) in {seconds:.1f} s")
+    if args.report:
+        write_json(args.report, dict(
+            command="fit", inputs=[str(i) for i in args.inputs], n_points=int(P.shape[0]),
+            n_dropped_nonfinite=int(dropped), settings=res.settings, converged=res.converged,
+            energy=res.energy, iterations=res.iterations, seconds=seconds,
+        ))
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``surfkf`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = os.environ.get("SURFKF_DEBUG") == "1"
+    try:
+        return int(args.func(args) or 0)
+    except SurfkfError as exc:
+        if debug:
+            raise
+        print(f"surfkf: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("surfkf: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except MemoryError:
+        print("surfkf: error: out of memory (try a lower --resolution)", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # disk full, permissions: the user's to fix, not a bug
+        if debug:
+            raise
+        print(f"surfkf: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as exc:  # noqa: BLE001 - last resort: one line, no traceback
+        if debug:
+            raise
+        print(f"surfkf: internal error: {type(exc).__name__}: {exc} (set SURFKF_DEBUG=1 for a traceback)",
+              file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

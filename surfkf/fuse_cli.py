@@ -1,0 +1,265 @@
+"""``surfkf fuse`` and ``surfkf sample``: command-line shells over :mod:`surfkf.fuse` and sampling.
+
+Outputs of ``fuse`` (all written atomically: temp file in the same folder, then rename):
+
+* ``OUTDIR/surface.ply``: binary PLY, vertex ``x y z variance`` (posterior variance of the position
+  along the vertex normal, squared metres), faces ``vertex_indices``;
+* ``OUTDIR/frames/NNNNNN.ply`` after every frame with ``--save-frames`` (NNNNNN: 0-based position);
+* ``OUTDIR/report.json``: settings and per-frame statistics;
+* ``OUTDIR/checkpoint.npz``: the filter state every few frames/seconds, for ``--resume``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, ResumeError
+
+__all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
+
+CHECKPOINT = "checkpoint.npz"
+PREVIEW_FRAMES = 20
+PREVIEW_POINTS = 200_000
+
+
+def add_fuse_parser(sub, add_model_options) -> None:
+    from .fuse import FuseSettings
+
+    d = FuseSettings()
+    p = sub.add_parser(
+        "fuse", help="fuse a sequence of range scans with the physically-based Kalman filter",
+        description="Fuse point-cloud or depth-image frames into one surface that improves with every frame "
+                    "(information-form Kalman filter, paper sec. 4). Writes OUTDIR/surface.ply (with per-vertex "
+                    "'variance'), OUTDIR/report.json and a checkpoint for --resume.",
+    )
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="point files (.ply .pcd .xyz .txt .npy .npz), a folder of them (natural order), a JSON "
+                        "manifest, or a Stanford .conf file")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created if needed)")
+    add_model_options(p)
+    p.add_argument("--memory", default="sticky", type=_memory_arg,
+                   help="where smoothness lives: sticky (the surface keeps what it has seen), rest (it relaxes to "
+                        "the template when data vanish) or a blend in [0, 1] (1 = sticky) [default: sticky]")
+    p.add_argument("--process-noise", type=_nonneg, default=d.process_noise, metavar="M_PER_SQRT_S",
+                   help="how fast the object may change: standard deviation of its random change per sqrt(second), "
+                        f"metres [default: {d.process_noise:g}]")
+    p.add_argument("--relax-time", type=_pos, default=d.relax_time, metavar="SECONDS",
+                   help="time constant of the relaxation to the rest shape in rest/blend mode; with frames 1 s apart "
+                        f"50 empty frames relax the smoothest deformation by exp(-50/T) [default: {d.relax_time:g} s]")
+    p.add_argument("--iterations", type=int, default=d.iterations,
+                   help=f"maximum linearizations per frame (iterated EKF) [default: {d.iterations}]")
+    p.add_argument("--save-frames", action="store_true", help="write OUTDIR/frames/NNNNNN.ply after every frame")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run from OUTDIR/checkpoint.npz (same inputs and settings)")
+    p.add_argument("--checkpoint-every", type=int, default=5, metavar="FRAMES",
+                   help="write a checkpoint every FRAMES frames (and at least every 30 s) [default: 5]")
+    p.add_argument("--variance", choices=("auto", "exact", "probe", "off"), default="auto",
+                   help="posterior variance method for the outputs [default: auto]")
+    p.set_defaults(func=run_fuse)
+
+
+def _memory_arg(text):
+    from .cli import _memory
+
+    return _memory(text)
+
+
+def _nonneg(text):
+    from .cli import _nonneg_float
+
+    return _nonneg_float(text)
+
+
+def _pos(text):
+    from .cli import _positive_float
+
+    return _positive_float(text)
+
+
+def frame_points(frame):
+    """World-frame points of a frame and the number of non-finite points dropped from it."""
+    ps = frame.read()
+    P = ps.points @ frame.pose[:3, :3].T + frame.pose[:3, 3]
+    return P, int(ps.n_dropped_nonfinite)
+
+
+def _settings_from_args(args):
+    from .fuse import FuseSettings
+
+    meas = args.measurement or "point-to-plane"
+    return FuseSettings(
+        prior=args.prior, smoothing=args.smoothing, measurement=meas, outliers=args.outliers,
+        memory=args.memory, process_noise=args.process_noise, relax_time=args.relax_time,
+        iterations=args.iterations,
+    ).validate()
+
+
+def _preview(seq, default_sigma):
+    """Points of the first frames (subsampled) and sensor origins: to place and size the template."""
+    clouds, origins = [], []
+    for fr in seq[:PREVIEW_FRAMES]:
+        P, _ = frame_points(fr)
+        if P.shape[0]:
+            clouds.append(P)
+            origins.append(fr.origin)
+    if not clouds:
+        raise InputError(f"none of the first {min(len(seq), PREVIEW_FRAMES)} frames has points: cannot place a template")
+    P = np.vstack(clouds)
+    if P.shape[0] > PREVIEW_POINTS:
+        P = P[np.random.default_rng(0).choice(P.shape[0], PREVIEW_POINTS, replace=False)]
+    return P, np.array(origins)
+
+
+def _fingerprint(seq, settings, args) -> str:
+    h = hashlib.sha256()
+    h.update(seq.fingerprint().encode())
+    h.update(json.dumps(settings.to_dict(), sort_keys=True, default=str).encode())
+    h.update(json.dumps(dict(template=str(args.template), resolution=args.resolution, sigma=args.sigma),
+                        sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _write_surface(path: Path, fuser, variance_method: str) -> None:
+    from .io import write_mesh_ply
+
+    props = None
+    if variance_method != "off":
+        props = {"variance": fuser.normal_variance(method=variance_method)}
+    write_mesh_ply(path, fuser.vertices(), fuser.template.F, props)
+
+
+class _Terminate(Exception):
+    pass
+
+
+def run_fuse(args) -> int:
+    from .cli import Progress, _log
+    from .fuse import Fuser
+    from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
+    from .surface import TriMesh
+    from .templates import make_template
+
+    settings = _settings_from_args(args)
+    if args.checkpoint_every < 1:
+        raise InputError(f"--checkpoint-every: expected >= 1, got {args.checkpoint_every}")
+    seq = load_sequence(args.inputs, default_sigma=args.sigma)
+    if len(seq) == 0:
+        raise InputError("the input holds no frames")
+    outdir = Path(args.output)
+    if outdir.exists() and not outdir.is_dir():
+        raise InputError(f"{outdir}: exists and is not a folder")
+    fp = _fingerprint(seq, settings, args)
+    ckpt = outdir / CHECKPOINT
+    rows: list = []
+    dropped_total = 0
+    if args.resume:
+        if not ckpt.exists():
+            raise ResumeError(f"{ckpt}: no checkpoint to resume from (run without --resume first)")
+        arrays, meta = load_checkpoint(ckpt)
+        if meta.get("fingerprint") != fp:
+            raise ResumeError(f"{ckpt}: was written for different inputs or settings; refusing to resume "
+                              "(run without --resume to start over)")
+        template = TriMesh(arrays.pop("template_V"), arrays.pop("template_F"))
+        fuser = Fuser(template, settings)
+        fuser.load_state(arrays)
+        rows = list(meta.get("frames", []))
+        dropped_total = int(meta.get("n_dropped_nonfinite", 0))
+        _log(args, f"surfkf fuse: resuming after frame {fuser.frames_done - 1} of {len(seq)}")
+    else:
+        outdir.mkdir(parents=True, exist_ok=True)
+        P0, origins = _preview(seq, args.sigma)
+        template = make_template(args.template, P0, resolution=args.resolution, origins=origins)
+        fuser = Fuser(template, settings)
+    if args.save_frames:
+        (outdir / "frames").mkdir(parents=True, exist_ok=True)
+
+    def checkpoint():
+        arrays = fuser.state_arrays()
+        arrays.update(template_V=fuser.template.V, template_F=fuser.template.F)
+        save_checkpoint(ckpt, arrays, dict(fingerprint=fp, frames=rows, n_dropped_nonfinite=dropped_total))
+
+    def on_term(signum, _frame):
+        raise _Terminate(signum)
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    bar = Progress(len(seq), "fusing", quiet=args.quiet)
+    last_ckpt = time.perf_counter()
+    t_start = time.perf_counter()
+    default_sigma = args.sigma if args.sigma is not None else 0.001
+    warned = False
+    try:
+        try:
+            for i in range(fuser.frames_done, len(seq)):
+                fr = seq[i]
+                P, nd = frame_points(fr)
+                if nd:
+                    dropped_total += nd
+                    if not warned:
+                        print(f"surfkf: warning: {fr.source}: dropped {nd} points with NaN/inf coordinates "
+                              "(counted in report.json; further drops are not reported here)", file=sys.stderr)
+                        warned = True
+                sigma = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else default_sigma)
+                st = fuser.step(P, sigma, fr.time, index=i)
+                row = dict(st.__dict__)
+                row.pop("extra", None)
+                row["n_dropped_nonfinite"] = nd
+                rows.append(row)
+                if args.save_frames:
+                    _write_surface(outdir / "frames" / f"{i:06d}.ply", fuser, args.variance)
+                bar.update(i + 1, f"res {st.residual_rms * 1e3:.2f} mm" if st.points_in else "no data")
+                if (i + 1) % args.checkpoint_every == 0 or time.perf_counter() - last_ckpt > 30:
+                    checkpoint()
+                    last_ckpt = time.perf_counter()
+        except (KeyboardInterrupt, _Terminate):
+            bar.close()
+            checkpoint()
+            print(f"surfkf: interrupted after frame {fuser.frames_done - 1}; checkpoint written, continue with "
+                  "--resume", file=sys.stderr)
+            return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    bar.close()
+    _write_surface(outdir / "surface.ply", fuser, args.variance)
+    checkpoint()
+    write_json(outdir / "report.json", dict(
+        command="fuse", inputs=[str(x) for x in args.inputs], n_frames=len(seq),
+        n_vertices=fuser.template.n_vertices, template=str(args.template), settings=settings.to_dict(),
+        prior_weight=fuser.lam, smoothing=fuser.smoothing, n_dropped_nonfinite=dropped_total,
+        seconds=time.perf_counter() - t_start, frames=rows,
+    ))
+    _log(args, f"surfkf fuse: {len(seq)} frames -> {outdir / 'surface.ply'} ({fuser.template.n_vertices} vertices)")
+    return 0
+
+
+def add_sample_parser(sub) -> None:
+    p = sub.add_parser(
+        "sample", help="draw random surfaces from the prior or the posterior of a fit",
+        description="Fit (or take) a surface and write random surfaces from the Gibbs prior (eq. 18) or the "
+                    "posterior (Appendix C), plus the +-k sigma confidence envelope.",
+    )
+    p.add_argument("inputs", nargs="*", metavar="INPUT", help="point data for a posterior (as for fit)")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR")
+    p.add_argument("--template", default="auto")
+    p.add_argument("--resolution", type=float, default=None)
+    p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate")
+    p.add_argument("--smoothing", type=float, default=None)
+    p.add_argument("--sigma", type=float, default=None)
+    p.add_argument("--kind", choices=("posterior", "prior"), default="posterior")
+    p.add_argument("-n", "--samples", type=int, default=4)
+    p.add_argument("--envelope", type=float, default=2.0, metavar="K", help="write +-K sigma surfaces [default: 2]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_sample)
+
+
+def _cmd_sample(args) -> int:
+    from .sample_cli import run_sample
+
+    return run_sample(args)

@@ -1,0 +1,543 @@
+"""Physically-based Kalman filter in information form (sec. 4, eqs. 25-29, Appendix D).
+
+The information (inverse covariance) of the estimate is split as in eq. (28),
+
+    S = K_s + S',
+
+a time-invariant prior stiffness ``K_s`` (sparse) plus a time-varying part ``S'`` that the
+Riccati equation (27) updates.  Each frame:
+
+* ``predict(dt)`` moves the mean with the system model (:class:`surfkf.dynamics.LagrangianDynamics`,
+  ``Phi = I`` for a static scene) and lets ``S'`` lose information to the process noise;
+* ``update(H, Rinv, d)`` solves ``(K_s + S'_- + H^T R^-1 H) du = H^T R^-1 (d - H u_-)`` (eqs. 26,
+  29, the gain is never formed) with multigrid, and adds the data information to ``S'``.
+
+Three representations of ``S'`` (``information=``):
+
+``'dense'``
+    The exact discrete Kalman filter, ``S`` dense ``(N, N)``: predict is
+    ``S <- (Phi S^-1 Phi^T + Q_d)^-1`` evaluated as ``A = Phi^-T S Phi^-1``,
+    ``S <- (I + A Q_d)^-1 A``.  Small problems and reference runs only.
+``'sparse'``
+    ``S'`` a sparse matrix; the update adds ``H^T R^-1 H`` exactly.  Exact (equal to the batch MAP
+    of all frames) for a static scene without process noise.  With dynamics the transport term of
+    eq. (27) is dropped and process noise uses the congruence ``W S' W``,
+    ``W = diag(1 / sqrt(1 + q_d s'_ii))``, which applies the diagonal rule below to the diagonal
+    and keeps correlation coefficients and the sparsity pattern.
+``'diagonal'``
+    The paper's approximation: ``S'`` diagonal, off-diagonal terms ignored (after eq. 28).  The
+    update adds the *row sums* of ``|H^T R^-1 H|`` (``data_information='rowsum'``, default) or its
+    diagonal (``'diagonal'``); process noise uses ``s' <- s' / (1 + q_d s')``.
+
+Design decisions (measured in ``docs/kalman.md``):
+
+* **Process noise, diagonal rule.** ``s' / (1 + q_d s')`` is exactly ``(1/s' + q_d)^-1`` -- the
+  information form of ``P + Q`` for a diagonal ``P`` -- and the exact solution over ``dt`` of the
+  diagonal of eq. (27) ``ds'/dt = -q s'^2`` without the ``F`` term.
+* **The transport term ``-S'F - F^T S'`` is dropped** in ``'sparse'``/``'diagonal'`` modes (the
+  mean still moves with ``F``).  For ``F = -C^-1 K_F`` its diagonal ``2 s'_i (K_F)_ii / c_i`` is
+  positive: the exact filter gains certainty in the *rough* modes that the elastic forces damp
+  toward the rest shape, but gains nothing in the rigid (null-space) modes.  A diagonal cannot
+  say "rough modes only": keeping the term inflates every node's information, making the filter
+  overconfident about rigid motion, so the surface stops following translating data.  Dropping
+  it loses only information the prior smoothness already supplies.
+* **Lumped data information.** For barycentric (row-stochastic) ``H`` the row sums of
+  ``H^T R^-1 H`` keep exactly the information about the mean and about every locally constant
+  field (``1^T S' 1`` is exact), and dominate ``H^T R^-1 H`` in the Loewner order, whereas its
+  diagonal keeps only ``sum_j w_j^2 / sum_j w_j`` (1/3 to 1/2 for a point inside a triangle) of
+  the information and makes the filter under-weight old data in the smooth modes that matter.
+* **The update solve uses the exact data term** ``H^T R^-1 H`` (sparse, cheap) with the
+  approximate prior ``K_s + S'_-``: the approximation then lives only in what is carried between
+  frames, and a single frame is the exact MAP estimate of eq. (12) for that prior.
+
+With a mass (state ``[v; u]``), ``'sparse'`` and ``'diagonal'`` modes track only the positions'
+information: the velocity is moved by the dynamics, not corrected by measurements (the
+force-driven tracking of sec. 2.4).  Use ``'dense'`` for the exact second-order filter.
+
+References
+----------
+Szeliski & Terzopoulos, eqs. (11), (12), (23)-(29), Appendix D (eqs. 40-41).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from numbers import Real
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+from .dynamics import LagrangianDynamics, _as_state, _as_stiffness, _per_node
+from .errors import InputError
+from .solve import MapSolver
+from .validate import as_positive
+
+__all__ = ["UpdateInfo", "InformationKalmanFilter", "memory_model"]
+
+#: ``information='dense'`` refuses states larger than this (an N x N float64 array each).
+DENSE_LIMIT = 6000
+
+_MODES = ("dense", "sparse", "diagonal")
+
+
+@dataclass
+class UpdateInfo:
+    """What one :meth:`InformationKalmanFilter.update` did.
+
+    Attributes
+    ----------
+    n_measurements : int
+        ``m``, rows of ``H`` (0 for an empty frame).
+    residual_rms_before, residual_rms_after : float
+        RMS over measurements of ``|d_i - H_i u|`` (row norm over the ``k`` columns) with the
+        predicted and the updated mean; ``nan`` when ``m = 0``.
+    iterations : int
+        Krylov iterations of the mean solve (0 for direct solves and empty frames).
+    seconds : float
+        Wall time of the update.
+    converged : bool
+        Whether the mean solve reached its tolerance.
+    solve_residual : float
+        Final relative residual of the mean solve.
+    method : str
+        ``'dense'``, ``'direct'``, ``'rs'``, ``'sa'`` or ``'none'`` (empty frame).
+    """
+
+    n_measurements: int
+    residual_rms_before: float
+    residual_rms_after: float
+    iterations: int
+    seconds: float
+    converged: bool = True
+    solve_residual: float = 0.0
+    method: str = "none"
+
+
+def memory_model(K, mode="rest", *, rest_fraction=0.01):
+    """Split a smoothness stiffness between the prior and the dynamics (sec. 4, Figs. 2f, 3b).
+
+    Returns ``(K_s, K_F) = (a K, (1 - a) K)`` with ``a = max(alpha, rest_fraction)``.
+
+    Parameters
+    ----------
+    K : (n, n) scipy.sparse matrix, symmetric PSD
+        The model's stiffness (membrane, thin plate, or a blend).
+    mode : {'rest', 'sticky'} or float in [0, 1]
+        ``'sticky'`` (``alpha = 1``): all smoothness in the prior ``K_s``; with ``K_F = 0`` the mean
+        never moves without data and the surface keeps what it has seen.  ``'rest'``
+        (``alpha = 0``): all smoothness in the dynamics; without data the surface relaxes to its
+        rest shape.  A float blends: any ``alpha < 1`` relaxes fully, with time constants scaled by
+        ``1 / (1 - alpha)``, and smooths each update's increment with ``alpha K``.
+    rest_fraction : float in (0, 1)
+        Minimum fraction of ``K`` kept in ``K_s``.
+
+    Returns
+    -------
+    K_s, K_F : (n, n) scipy.sparse.csr_matrix
+
+    Notes
+    -----
+    Why ``K_s`` never drops to zero: ``K_s`` is the only spatial coupling in the update
+    ``(K_s + S' + H^T R^-1 H) du = H^T R^-1 (d - H u)``.  With ``K_s = 0`` and a diagonal ``S'`` the
+    increment is confined to the nodes springs attach to (spikes, no interpolation) and the system
+    is singular at nodes without information.  Any ``K_s = eps K`` restores interpolation: where
+    ``S' = 0`` the increment is the ``K``-harmonic (membrane) or biharmonic (thin plate)
+    interpolant whatever ``eps`` is, and ``eps`` only sets how much the increment is smoothed
+    where information exists.  It does not make the surface sticky, because ``K_s`` never acts on
+    the mean in ``predict``: relaxation to the rest shape is complete for every ``alpha < 1``.
+    """
+    K = _as_stiffness(K, "K")
+    eps = as_positive(rest_fraction, "rest_fraction")
+    if eps >= 1:
+        raise InputError(f"rest_fraction: expected a number in (0, 1), got {eps!r}")
+    if isinstance(mode, str):
+        if mode not in ("rest", "sticky"):
+            raise InputError(f"mode: expected 'rest', 'sticky' or a float in [0, 1], got {mode!r}")
+        alpha = 0.0 if mode == "rest" else 1.0
+    elif isinstance(mode, Real) and not isinstance(mode, bool):
+        alpha = float(mode)
+        if not 0.0 <= alpha <= 1.0:
+            raise InputError(f"mode: a float alpha must lie in [0, 1], got {alpha!r}")
+    else:
+        raise InputError(f"mode: expected 'rest', 'sticky' or a float in [0, 1], got {type(mode).__name__}")
+    a = max(alpha, eps)
+    return (a * K).tocsr(), ((1.0 - a) * K).tocsr()
+
+
+def _as_measurement_matrix(H, n: int) -> sp.csr_matrix:
+    if sp.issparse(H):
+        H = sp.csr_matrix(H, dtype=np.float64, copy=True)
+    else:
+        try:
+            a = np.array(H, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"H: expected a sparse or dense (m, {n}) matrix, got {type(H).__name__}") from None
+        if a.ndim == 1 and a.size == 0:
+            a = a.reshape(0, n)
+        if a.ndim != 2:
+            raise InputError(f"H: expected a 2-D (m, {n}) matrix, got shape {a.shape}")
+        H = sp.csr_matrix(a)
+    if H.shape[1] != n:
+        raise InputError(f"H: expected {n} columns (one per node), got shape {H.shape}")
+    if H.nnz and not np.isfinite(H.data).all():
+        raise InputError("H: contains NaN or inf")
+    return H
+
+
+def _as_weights(Rinv, m: int) -> sp.csr_matrix:
+    """``R^-1`` as a sparse ``(m, m)``: from a scalar, ``(m,)`` weights or a sparse matrix."""
+    if sp.issparse(Rinv):
+        Ri = _as_stiffness(Rinv, "Rinv", m)
+        if Ri.nnz and Ri.diagonal().min() < 0:
+            raise InputError("Rinv: has negative diagonal entries")
+        return Ri
+    r = _per_node(Rinv, m, "Rinv", allow_zero=True)
+    return sp.diags(r).tocsr()
+
+
+def _as_data(d, m: int, k: int | None) -> np.ndarray:
+    try:
+        a = np.array(d, dtype=np.float64, copy=True)
+    except (TypeError, ValueError):
+        raise InputError(f"d: expected a numeric array, got {type(d).__name__}") from None
+    want = (m,) if k is None else (m, k)
+    if a.size == 0 and m == 0:
+        return np.zeros(want)
+    if a.shape != want:
+        raise InputError(f"d: expected shape {want} (rows of H, columns of the mean), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise InputError("d: contains NaN or inf")
+    return a
+
+
+def _rms(r: np.ndarray) -> float:
+    if r.shape[0] == 0:
+        return float("nan")
+    sq = r * r if r.ndim == 1 else np.sum(r * r, axis=1)
+    return float(np.sqrt(np.mean(sq)))
+
+
+def _lump(W: sp.spmatrix, rule: str) -> np.ndarray:
+    """Diagonal surrogate of an information matrix ``W``: row sums of ``|W|`` or the diagonal."""
+    if rule == "diagonal":
+        return W.diagonal().copy()
+    # diag(|W| 1) - W is diagonally dominant, hence PSD: the lumped matrix dominates W, and for
+    # entry-wise non-negative W it is exact on constant fields (1^T W 1 is kept).
+    return np.asarray(abs(W).sum(axis=1)).ravel()
+
+
+class InformationKalmanFilter:
+    """Sequential estimator of a physically-based model in information form (eqs. 25-29).
+
+    Parameters
+    ----------
+    K_s : (n, n) scipy.sparse matrix, symmetric PSD
+        Prior ("sticky") stiffness, the time-invariant part of ``S`` (eq. 28).
+    dynamics : LagrangianDynamics or None
+        System model (eq. 23).  ``None``: static scene, ``Phi = I``, no process noise.
+    u0 : (n,) or (n, k) float64
+        Initial mean (e.g. the template or rest shape).  ``k`` columns share all matrices
+        (x, y, z of isotropic springs; or one scalar offset per node with ``(n,)``).
+    S0 : float, (n,) float64 or (n, n) sparse
+        Initial ``S'`` of the positions: the information of ``u0`` beyond ``K_s`` (velocities use
+        ``velocity_information``).  It must make ``K_s + S0``
+        positive definite on the modes no data will ever see (e.g. ``S0 > 0`` with a membrane
+        ``K_s``, whose constants are free).
+    information : {'diagonal', 'sparse', 'dense'}
+        Representation of ``S'`` (module docstring).
+    data_information : {'rowsum', 'diagonal'}
+        How ``'diagonal'`` mode turns ``H^T R^-1 H`` (and a sparse ``S0``) into a diagonal.
+    v0 : (n,) or (n, k) float64, optional
+        Initial velocity (second-order dynamics only; default 0).
+    velocity_information : float or (n,) float64
+        Information of ``v0`` (``'dense'`` mode with a mass only).
+    **solver_options
+        Forwarded to :class:`surfkf.solve.MapSolver` for the update solve (``method``, ``order``,
+        ``coordinates``, ``rtol``, ``maxiter``, ``strict``).  The hierarchy is built on the first
+        non-empty frame and reused (:meth:`MapSolver.update`) on every later one.
+
+    Attributes
+    ----------
+    K_s : (n, n) csr
+    dynamics : LagrangianDynamics or None
+    information : str
+    n : int
+        Nodes.
+    k : int or None
+        Columns of the mean (``None`` for an ``(n,)`` mean).
+
+    Examples
+    --------
+    >>> kf = InformationKalmanFilter(K_s, dyn, V0, S0=1e-2, information='diagonal')  # doctest: +SKIP
+    >>> for dt, (H, Rinv, d) in frames:                                               # doctest: +SKIP
+    ...     kf.predict(dt)
+    ...     info = kf.update(H, Rinv, d, x0=kf.mean)
+    """
+
+    def __init__(
+        self,
+        K_s,
+        dynamics,
+        u0,
+        S0=0.0,
+        *,
+        information: str = "diagonal",
+        data_information: str = "rowsum",
+        v0=None,
+        velocity_information=1.0,
+        **solver_options,
+    ):
+        self.K_s = _as_stiffness(K_s, "K_s")
+        n = self.K_s.shape[0]
+        self.n = n
+        if dynamics is not None and not isinstance(dynamics, LagrangianDynamics):
+            raise InputError(f"dynamics: expected LagrangianDynamics or None, got {type(dynamics).__name__}")
+        if dynamics is not None and dynamics.n != n:
+            raise InputError(f"dynamics: has {dynamics.n} nodes, K_s has {n}")
+        self.dynamics = dynamics
+        if information not in _MODES:
+            raise InputError(f"information: expected one of {_MODES}, got {information!r}")
+        if data_information not in ("rowsum", "diagonal"):
+            raise InputError(f"data_information: expected 'rowsum' or 'diagonal', got {data_information!r}")
+        self.information = information
+        self.data_information = data_information
+        u0 = _as_state(u0, n, "u0")
+        self.k = None if u0.ndim == 1 else u0.shape[1]
+        order = 1 if dynamics is None else dynamics.order
+        N = n * order
+        self._N = N
+        self._pos = slice(N - n, N)
+        if dynamics is not None:
+            dynamics.rest_state(self.k)  # column count of the rest shape must match the mean
+        x = np.zeros((N,) + u0.shape[1:])
+        x[self._pos] = u0
+        if v0 is not None:
+            if order == 1:
+                raise InputError("v0: only meaningful with a mass (second-order dynamics)")
+            v0 = _as_state(v0, n, "v0")
+            if v0.shape != u0.shape:
+                raise InputError(f"v0: expected shape {u0.shape} like u0, got {v0.shape}")
+            x[:n] = v0
+        self._x = x
+
+        S0m = _as_stiffness(S0, "S0", n) if sp.issparse(S0) else sp.diags(_per_node(S0, n, "S0", allow_zero=True))
+        S0m = S0m.tocsr()
+        if information == "diagonal":
+            self._s = _lump(S0m, data_information) if sp.issparse(S0) else S0m.diagonal().copy()
+        elif information == "sparse":
+            self._Sp = S0m
+        else:
+            if N > DENSE_LIMIT:
+                raise InputError(
+                    f"information='dense': state of {N} > {DENSE_LIMIT} unknowns; use 'sparse' or 'diagonal'"
+                )
+            self._Ks_dense = np.zeros((N, N))
+            self._Ks_dense[self._pos, self._pos] = self.K_s.toarray()
+            self._Sd = np.zeros((N, N))
+            self._Sd[self._pos, self._pos] = S0m.toarray()
+            if order == 2:
+                self._Sd[:n, :n] = np.diag(_per_node(velocity_information, n, "velocity_information", allow_zero=False))
+        self._solver_options = dict(solver_options)
+        self._solver: MapSolver | None = None
+
+    # -- state ------------------------------------------------------------------------------
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Current position estimate ``u : (n,) or (n, k)`` (read-only view)."""
+        v = self._x[self._pos]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def velocity(self) -> np.ndarray | None:
+        """Current velocity estimate (second-order dynamics), else ``None`` (read-only view)."""
+        if self._N == self.n:
+            return None
+        v = self._x[: self.n]
+        v.flags.writeable = False
+        return v
+
+    @property
+    def state(self) -> np.ndarray:
+        """The full state ``u`` or ``[v; u]`` (read-only view)."""
+        v = self._x[...]
+        v.flags.writeable = False
+        return v
+
+    def time_varying_information(self) -> sp.csr_matrix:
+        """``S'`` of eq. (28) as a sparse matrix (``(N, N)`` in dense mode, else ``(n, n)``)."""
+        if self.information == "diagonal":
+            return sp.diags(self._s).tocsr()
+        if self.information == "sparse":
+            return self._Sp.copy()
+        return sp.csr_matrix(self._Sd)
+
+    def information_matrix(self) -> sp.csr_matrix:
+        """``S = K_s + S'`` (eq. 28) as a sparse matrix.
+
+        ``(N, N)`` for the full state in ``'dense'`` mode; ``(n, n)`` for the positions in
+        ``'sparse'`` and ``'diagonal'`` modes (which do not track velocity information).
+        """
+        if self.information == "dense":
+            return sp.csr_matrix(self._Ks_dense + self._Sd)
+        return (self.K_s + self.time_varying_information()).tocsr()
+
+    # -- the filter -------------------------------------------------------------------------
+
+    def predict(self, dt) -> None:
+        """Propagate the estimate over ``dt`` with the system model (eq. 23, Riccati eq. 27).
+
+        Parameters
+        ----------
+        dt : float, >= 0
+            Time since the last frame (ignored for a static filter).
+        """
+        dt = as_positive(dt, "dt", allow_zero=True)
+        dyn = self.dynamics
+        if dyn is None or dt == 0.0:
+            return
+        # u_- = u_rest + Phi (u_+ - u_rest)
+        self._x = dyn.predict_mean(self._x, dt)
+        if self.information == "dense":
+            Finv = dyn.transition(dt).inverse
+            S = self._Ks_dense + self._Sd
+            # P <- Phi P Phi^T   <=>   S <- Phi^-T S Phi^-1
+            B = np.asarray(Finv.T @ S)
+            A = np.asarray(Finv.T @ B.T).T
+            Q = dyn.discrete_noise(dt).toarray()
+            if Q.any():
+                # P <- P + Q   <=>   S <- (S^-1 + Q)^-1 = (I + S Q)^-1 S
+                A = np.linalg.solve(np.eye(self._N) + A @ Q, A)
+            A = 0.5 * (A + A.T)
+            self._Sd = A - self._Ks_dense
+            return
+        q = dyn.position_noise(dt)
+        if not q.any():
+            return
+        if self.information == "diagonal":
+            # dS'/dt = -S' Q S' on a diagonal S' (eq. 27, F term dropped): s' <- s' / (1 + q dt s')
+            self._s = self._s / (1.0 + q * self._s)
+        else:
+            # the same rule on the diagonal, as a congruence that keeps correlations and pattern
+            w = 1.0 / np.sqrt(1.0 + q * self._Sp.diagonal())
+            W = sp.diags(w)
+            self._Sp = (W @ self._Sp @ W).tocsr()
+
+    def update(self, H, Rinv, d, *, x0=None, rtol=None) -> UpdateInfo:
+        """Fuse one frame of linear measurements ``d = H u + r``, ``r ~ N(0, R)`` (eq. 24).
+
+        Parameters
+        ----------
+        H : (m, n) scipy.sparse (or dense) matrix
+            Measurement (interpolation) matrix acting on the node positions; ``m = 0`` is an
+            empty frame (occlusion): nothing changes.
+        Rinv : float, (m,) float64 or (m, m) sparse
+            Inverse measurement covariance (spring stiffnesses ``1 / sigma^2``).
+        d : (m,) or (m, k) float64
+            Measurements, one column per column of the mean.  For a measurement linearized at
+            ``u_hat`` (eqs. 30-31) pass ``d = r + H u_hat`` with ``r = d_raw - h(u_hat)``.
+        x0 : (n,) or (n, k) float64, optional
+            Guess of the *updated* mean to warm-start an iterative solve (e.g. the result of
+            :meth:`posterior_mean` in a re-attachment loop).  Ignored by direct solves.
+        rtol : float, optional
+            Relative residual tolerance of the solve (default: the solver's).
+
+        Returns
+        -------
+        UpdateInfo
+
+        Notes
+        -----
+        Call once per frame: each call adds the frame's information.  To iterate a linearization
+        (re-attach springs at the new surface), use :meth:`posterior_mean`, which changes nothing,
+        and commit the final linearization with :meth:`update`.
+        """
+        x, W, info = self._posterior(H, Rinv, d, x0, rtol)
+        if W is None:
+            return info
+        self._x = x
+        if self.information == "dense":
+            self._Sd[self._pos, self._pos] += W.toarray()
+        elif self.information == "diagonal":
+            # S'_+ = S'_- + lump(H^T R^-1 H)
+            self._s = self._s + _lump(W, self.data_information)
+        else:
+            # S'_+ = S'_- + H^T R^-1 H
+            self._Sp = (self._Sp + W).tocsr()
+        return info
+
+    def posterior_mean(self, H, Rinv, d, *, x0=None, rtol=None):
+        """The mean :meth:`update` would produce, without changing the filter.
+
+        Same parameters as :meth:`update`.  Returns ``(u, UpdateInfo)`` with ``u : (n,) or (n, k)``
+        (a new array).  Use it to iterate the linearization of eqs. (30)-(31) around the
+        updated surface, then call :meth:`update` once with the final ``H`` and ``d``.
+        """
+        x, _, info = self._posterior(H, Rinv, d, x0, rtol)
+        return x[self._pos].copy(), info
+
+    def _posterior(self, H, Rinv, d, x0, rtol):
+        """``(x_+, W = H^T R^-1 H or None for an empty frame, UpdateInfo)``; no state change."""
+        t0 = time.perf_counter()
+        n = self.n
+        H = _as_measurement_matrix(H, n)
+        m = H.shape[0]
+        d = _as_data(d, m, self.k)
+        Ri = _as_weights(Rinv, m)
+        if m == 0:
+            return self._x, None, UpdateInfo(0, float("nan"), float("nan"), 0, time.perf_counter() - t0)
+        u = self._x[self._pos]
+        # d - H u: the residual (spring extensions), eq. (25)
+        r = d - H @ u
+        before = _rms(r)
+        HtRi = (H.T @ Ri).tocsr()
+        # W = H^T R^-1 H, the data information (eq. 27)
+        W = (HtRi @ H).tocsr()
+        # g = H^T R^-1 (d - H u), the spring forces (eq. 11)
+        g = HtRi @ r
+        if self.information == "dense":
+            pp = self._pos
+            S = self._Ks_dense + self._Sd
+            S[pp, pp] += W.toarray()
+            G = np.zeros((self._N,) + g.shape[1:])
+            G[pp] = g
+            # du = S_+^-1 H^T R^-1 (d - H u)   (eqs. 26, 29)
+            try:
+                dx = sla.solve(S, G, assume_a="pos")
+            except np.linalg.LinAlgError:
+                raise InputError(
+                    "the information matrix K_s + S' is not positive definite; give S0 > 0 on the modes "
+                    "the prior leaves free"
+                ) from None
+            x = self._x + dx
+            iterations, converged, res, method = 0, True, 0.0, "dense"
+        else:
+            if self.information == "diagonal":
+                # (K_s + S'_- + H^T R^-1 H) du = H^T R^-1 (d - H u)   (eq. 29; exact data term)
+                A = (self.K_s + sp.diags(self._s) + W).tocsr()
+            else:
+                A = (self.K_s + self._Sp + W).tocsr()
+            if self._solver is None:
+                self._solver = MapSolver(A, **self._solver_options)
+            else:
+                self._solver.update(A)  # same unknowns every frame: keep the hierarchy
+            du0 = None
+            if x0 is not None:
+                du0 = _as_state(x0, n, "x0")
+                if du0.shape != u.shape:
+                    raise InputError(f"x0: expected shape {u.shape} like the mean, got {du0.shape}")
+                du0 = du0 - u
+            du, info = self._solver.solve(g, x0=du0, rtol=rtol)
+            x = self._x.copy()
+            x[self._pos] += du
+            iterations, converged, res, method = info.iterations, info.converged, info.final_residual, info.method
+        after = _rms(d - H @ x[self._pos])
+        return x, W, UpdateInfo(m, before, after, iterations, time.perf_counter() - t0, converged, res, method)
+
+    def step(self, dt, H, Rinv, d, **update_options) -> UpdateInfo:
+        """``predict(dt)`` then ``update(H, Rinv, d, **update_options)``."""
+        self.predict(dt)
+        return self.update(H, Rinv, d, **update_options)
