@@ -33,8 +33,10 @@ from .validate import as_points, as_positive, as_sigma
 
 __all__ = ["FitResult", "fit_surface"]
 
-#: Iterations during which the prior weight follows the surface area (see fit_surface).
+#: Minimum iterations of the adaptation phase (see fit_surface).
 WARMUP = 3
+#: Upper bound of the robust inlier scale relative to the nominal sigma.
+ROBUST_MAX_SCALE = 20.0
 
 
 @dataclass
@@ -62,6 +64,17 @@ class FitResult:
     iterations: list = field(default_factory=list)
     settings: dict = field(default_factory=dict)
     converged: bool = False
+    system: sp.csr_matrix | None = None
+
+    def normal_variance(self, method: str = "auto", rng=0) -> np.ndarray:
+        """Posterior variance ``(n,)`` of each vertex along its normal: ``diag(A^-1)`` (App. C).
+
+        ``A`` is the posterior information of the normal offsets at the fitted surface
+        (prior plus linearized data term, eqs. 12, 31).
+        """
+        from .uncertainty import posterior_variance
+
+        return posterior_variance(self.system, method=method, rng=rng).variance
 
     @property
     def V(self):
@@ -72,13 +85,89 @@ class FitResult:
         return self.mesh.F
 
 
-def _data_term(mesh, P, sigma, measurement, N):
-    att = mesh.closest_points(P)
-    if measurement == "spring":
-        meas = spring_terms(mesh, P, sigma, att, N)
-    else:
-        meas = point_to_plane_terms(mesh, P, sigma, att, N)
-    return meas, att
+def isolated_points(P: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
+    """Mask of points far from their ``k`` nearest neighbours (kd-tree): likely gross outliers.
+
+    A point is isolated when its distance to its k-th neighbour exceeds ``factor`` times the
+    median of that distance over all points (scans sample surfaces densely; outliers along rays
+    or in the bounding box are sparse).
+    """
+    from scipy.spatial import cKDTree
+
+    if P.shape[0] <= k:
+        return np.zeros(P.shape[0], bool)
+    dk = cKDTree(P).query(P, k=k + 1)[0][:, -1]
+    return dk > factor * np.median(dk)
+
+
+class _DataModel:
+    """The data term of the fit: Gaussian springs, or contaminated-Gaussian springs (eq. 35).
+
+    The robust sensor is annealed while the fit adapts: the lower bound on the inlier noise scale
+    starts at the robust spread of the template's residuals and halves whenever the surface has
+    settled at the current scale (RMS step below half of it), down to the nominal sigma; EM
+    estimates scale, epsilon and the outlier spread within those bounds.  A far template (all residuals large) thus starts with everything
+    an inlier and sharpens as it approaches the data; then the model is frozen.
+    """
+
+    def __init__(self, P, s, measurement, outliers):
+        self.P, self.s, self.measurement, self.outliers = P, s, measurement, outliers
+        self.kind = "spring" if measurement == "spring" else "point-to-plane"
+        self.model = None
+        self.frozen = False
+        self.start = None
+        self.it = 0
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        self.extent = float(np.linalg.norm(hi - lo)) or 1.0
+        # While adapting, isolated points are left out: a far template cannot yet tell them
+        # from data, and sparse outliers in front of the surface would hold it back.
+        self.dense = None if outliers == "off" else ~isolated_points(P)
+        self.use_all = False
+
+    def finish_adapting(self) -> None:
+        """From now on: every point, and one more estimate of the sensor model, then fixed."""
+        self.use_all = True
+        self.model = None
+
+    def lower_scale(self) -> float:
+        return min(ROBUST_MAX_SCALE, max(1.0, self.start * 0.5**self.it))
+
+    @property
+    def annealed(self) -> bool:
+        return self.outliers == "off" or (self.start is not None and self.lower_scale() <= 1.0)
+
+    def advance(self, step_rms: float) -> None:
+        """Halve the lower noise-scale bound once the surface has settled at the current one."""
+        if self.start is not None and step_rms < 0.5 * self.lower_scale() * float(np.median(self.s)):
+            self.it += 1
+
+    def terms(self, mesh, N):
+        """``(Measurement, true data energy, inlier probabilities or None)`` at ``mesh``."""
+        if self.outliers == "off":
+            att = mesh.closest_points(self.P)
+            make = spring_terms if self.kind == "spring" else point_to_plane_terms
+            meas = make(mesh, self.P, self.s, att, N)
+            return meas, meas.energy(), None
+        from .robust import ContaminatedGaussian, estimate_parameters, robust_terms
+
+        if not self.use_all and self.dense is not None and self.dense.sum() >= 4:
+            P, s = self.P[self.dense], self.s[self.dense]
+        else:
+            P, s = self.P, self.s
+        att = mesh.closest_points(P)
+        d = P - att.points
+        r = np.linalg.norm(d, axis=1) if self.kind == "spring" else np.abs(np.einsum("mj,mj->m", att.normals, d))
+        if not self.frozen or self.model is None:
+            if self.start is None:
+                self.start = float(np.median(r / s) / 0.6745)
+            lo = self.lower_scale()
+            if self.outliers == "auto":
+                self.model = estimate_parameters(r, s, extent=self.extent,
+                                                 scale_bounds=(lo, ROBUST_MAX_SCALE)).model
+            else:
+                self.model = ContaminatedGaussian(s * lo, epsilon=float(self.outliers))
+        meas, st = robust_terms(mesh, P, self.model, att, N, kind=self.kind)
+        return meas, st.energy, st.responsibilities
 
 
 def fit_surface(
@@ -90,8 +179,10 @@ def fit_surface(
     prior: str = "thin-plate",
     smoothing: float | None = None,
     measurement: str = "spring",
+    outliers="auto",
     origins=None,
     max_iterations: int = 60,
+    max_adapt: int = 30,
     tol: float = 1e-6,
     rtol: float = 1e-6,
     callback=None,
@@ -116,9 +207,14 @@ def fit_surface(
         default: the template's mean edge length.
     measurement : {'spring', 'point-to-plane'}
         Fixed-attachment springs (monotone MM iteration) or point-to-plane springs.
+    outliers : 'auto', 'off' or float
+        Contaminated-Gaussian sensor (eq. 35) with parameters estimated by EM (``'auto'``),
+        plain Gaussian springs (``'off'``), or a fixed outlier fraction.
     origins : (k, 3) float64, optional
         Sensor positions (used by ``template='auto'``).
     max_iterations : int
+    max_adapt : int
+        Iterations of the adaptation phase at most (see Notes).
     tol : float
         Stop when the relative energy decrease falls below ``tol`` and the RMS step is below
         ``1e-3`` of the mean edge length.
@@ -130,6 +226,15 @@ def fit_surface(
     Returns
     -------
     FitResult
+
+    Notes
+    -----
+    Two phases.  While the surface is still travelling toward the data (RMS step above a tenth
+    of the vertex spacing, at most ``max_adapt`` iterations) the prior weight follows the
+    surface's area and the robust sensor's parameters are re-estimated by EM from the current
+    residuals: an annealing from the template's scale down to the sensor's.  Then both are
+    frozen, the objective is fixed, and every further iteration is a majorize-minimize step
+    whose true energy (prior + ``sum -log p(d_i | closest point)``) cannot increase.
     """
     if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2:
         arrays = [as_points(p, f"points[{i}]") for i, p in enumerate(points)]
@@ -145,6 +250,8 @@ def fit_surface(
         raise InputError(f"points: a fit needs at least 4 points, got {P.shape[0]}")
     if measurement not in ("spring", "point-to-plane"):
         raise InputError(f"measurement: expected 'spring' or 'point-to-plane', got {measurement!r}")
+    if not (outliers in ("auto", "off") or (isinstance(outliers, float) and 0.0 < outliers < 1.0)):
+        raise InputError(f"outliers: expected 'auto', 'off' or a fraction in (0, 1), got {outliers!r}")
     prior_order(prior)
 
     tmpl = make_template(template, P, resolution=resolution, origins=origins)
@@ -152,30 +259,33 @@ def fit_surface(
     K = prior_stiffness(tmpl, prior)
     ell = tmpl.mean_edge_length if smoothing is None else as_positive(smoothing, "smoothing")
     w = 1.0 / s**2
+    data = _DataModel(P, s, measurement, outliers)
     result = FitResult(mesh, tmpl, settings=dict(
         template=template if isinstance(template, str) else "mesh", n_vertices=tmpl.n_vertices,
-        prior=prior, smoothing=ell, measurement=measurement, n_points=int(P.shape[0]),
+        prior=prior, smoothing=ell, measurement=measurement, outliers=outliers, n_points=int(P.shape[0]),
     ))
     solver = None
-    delta = None
-    prev_E = None
     edge = tmpl.mean_edge_length
+    frozen_at = None
+    lam = None
     for it in range(max_iterations):
         t0 = time.perf_counter()
         N = mesh.vertex_normals
-        meas, att = _data_term(mesh, P, s, measurement, N)
-        # Data information density per area of the current surface sets lam (see prior.py); it is
-        # frozen after a few warm-up iterations (the surface has reached the data by then), so the
-        # objective is fixed and the energy decreases monotonically from there on.
-        if it < WARMUP:
-            lam = smoothness_weight(w.sum() / mesh.face_areas.sum(), ell, prior)
+        meas, E_data, inlier = data.terms(mesh, N)
+        if frozen_at is None:
+            # The prior weight follows the *effective* data information (robust stiffnesses),
+            # so down-weighting suspect points never lets the prior shrink the surface.
+            rows = 3 if data.kind == "spring" else 1
+            lam = smoothness_weight(meas.Rinv.sum() / rows / mesh.face_areas.sum(), ell, prior)
+        else:
+            data.frozen = True  # the sensor model of the first MM iteration stays fixed
         Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
         Ad, bd = meas.normal_equations()
-        E = Ep + meas.energy()
+        E = Ep + E_data
         if it == 0:
             result.energy.append(E)
-        elif prev_E is not None:
-            result.energy[-1] = E  # energy after re-attachment at the new surface
+        else:
+            result.energy[-1] = E  # the true energy at the new surface, re-attached
         A = (Ap + Ad).tocsr()
         # A vertex that no data touch and whose prior row vanishes would be singular.
         A = A + sp.diags(np.full(A.shape[0], 1e-12 * (A.diagonal().mean() + 1e-300)))
@@ -184,7 +294,7 @@ def fit_surface(
             solver = MapSolver(A, order=prior_order(prior), coordinates=mesh.V, rtol=rtol)
         else:
             solver.update(A)
-        delta, info = solver.solve(b, x0=None if delta is None else np.zeros_like(b))
+        delta, info = solver.solve(b)
         # Majorizer value after the step (exact: the offset energy is quadratic).
         E_new = E - float(b @ delta) + 0.5 * float(delta @ (A @ delta))
         mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
@@ -192,20 +302,31 @@ def fit_surface(
         stats = dict(
             iteration=it, energy=E, energy_bound=E_new, residual_rms=float(np.sqrt(np.mean(meas.r**2))),
             step_rms=step_rms, solver_iterations=info.iterations, solver_method=info.method,
-            lam=lam, seconds=time.perf_counter() - t0,
+            lam=lam, phase="adapt" if frozen_at is None else "mm", seconds=time.perf_counter() - t0,
         )
+        if inlier is not None:
+            stats["inlier_fraction"] = float(np.mean(inlier > 0.5))
+            stats["sigma1"] = float(np.median(data.model.sigma1))
+            stats["epsilon"] = float(data.model.epsilon)
         result.iterations.append(stats)
         result.energy.append(E_new)
         if callback is not None:
             callback(it, mesh, stats)
-        rel = (E - E_new) / max(abs(E), 1e-300)
-        prev_E = E
-        if it >= WARMUP and rel < tol and step_rms < 1e-3 * edge:
+        if frozen_at is None:
+            data.advance(step_rms)
+            if (it >= WARMUP - 1 and data.annealed and step_rms < 0.1 * edge) or it + 1 >= max_adapt:
+                frozen_at = it + 1
+                data.finish_adapting()
+        elif (E - E_new) / max(abs(E), 1e-300) < tol and step_rms < 1e-3 * edge:
             result.converged = True
             break
-    # Final energy at the final attachments.
-    meas, _ = _data_term(mesh, P, s, measurement, mesh.vertex_normals)
-    _, _, Ep = offset_prior(K, mesh.V, mesh.vertex_normals, lam)
-    result.energy[-1] = Ep + meas.energy()
+    # Final energy and posterior system at the final attachments.
+    N = mesh.vertex_normals
+    meas, E_data, _ = data.terms(mesh, N)
+    Ap, _, Ep = offset_prior(K, mesh.V, N, lam)
+    result.energy[-1] = Ep + E_data
+    result.system = (Ap + meas.normal_equations()[0]).tocsr()
+    result.settings["frozen_at"] = frozen_at
+    result.settings["prior_weight"] = lam
     result.mesh = mesh
     return result

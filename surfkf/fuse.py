@@ -40,6 +40,11 @@ from .validate import as_points, as_positive, as_rng, as_sigma
 
 __all__ = ["FuseSettings", "FrameStats", "Fuser"]
 
+#: The update solver's hierarchy is built on ``K_s + f rho A_i`` with this ``f``: prior-dominated,
+#: because the prior-dominated (unseen) regions are the hard part for multigrid; data-dominated
+#: rows are diagonally dominant and smoothed well by any hierarchy.
+PREPARE_FRACTION = 1e-3
+
 
 @dataclass
 class FuseSettings:
@@ -155,7 +160,6 @@ class Fuser:
         self.time = None
         self.frames_done = 0
         self._rng = as_rng(self.settings.seed)
-        self._robust = None
         if info_density is not None:
             self._build(as_positive(info_density, "info_density"))
 
@@ -169,7 +173,8 @@ class Fuser:
         if st.memory == "sticky":
             damping = 1.0  # K_F = 0: a random walk; the damping value is irrelevant
         else:
-            damping = relaxation_damping(K_F, st.relax_time, dt=1.0)
+            # From the full K: a blend alpha then relaxes 1 / (1 - alpha) times slower than 'rest'.
+            damping = relaxation_damping(K, st.relax_time, dt=1.0)
         dyn = LagrangianDynamics(
             K_F, damping=damping, rest=np.zeros(n), process_noise=st.process_noise**2,
             solver_options=dict(order=prior_order(st.prior), coordinates=self.X0, rtol=1e-8),
@@ -181,6 +186,9 @@ class Fuser:
             K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
             order=prior_order(st.prior), coordinates=self.X0, rtol=st.rtol,
         )
+        # The hierarchy comes from a data-independent matrix (prior plus the typical data
+        # information per vertex), so a resumed run rebuilds exactly the same one.
+        self.kf.prepare_solver((K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr())
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -299,20 +307,23 @@ class Fuser:
         return stats
 
     def _robust_weights(self, meas, s):
-        """Inlier probabilities of the rows (contaminated Gaussian, eq. 35) and the outlier count."""
+        """Contaminated-Gaussian (eq. 35) EM weights of the rows, relative to ``1/sigma^2``.
+
+        The model (inlier scale, outlier fraction and spread) is re-estimated from this
+        linearization's residuals (``outliers='auto'``), or uses the fixed outlier fraction.
+        Returns the factor on ``R^-1`` per row and the number of points more likely outliers.
+        """
         from .robust import ContaminatedGaussian
 
         rows_per_point = meas.m // len(s)
-        r = meas.r.reshape(len(s), rows_per_point)
-        rn = np.linalg.norm(r, axis=1)
-        if self._robust is None:
-            eps = None if self.settings.outliers == "auto" else float(self.settings.outliers)
-            self._robust = ContaminatedGaussian.auto(rn, s, epsilon=eps)
-        elif self.settings.outliers == "auto":
-            self._robust = self._robust.refit(rn, s)
-        p = self._robust.inlier_probability(rn, s)
-        stiff = self._robust.stiffness_factor(p, s)
-        return np.repeat(stiff, rows_per_point), int(np.sum(p < 0.5))
+        rn = np.linalg.norm(meas.r.reshape(len(s), rows_per_point), axis=1)
+        if self.settings.outliers == "auto":
+            model = ContaminatedGaussian.auto(rn, s, dim=rows_per_point)
+        else:
+            model = ContaminatedGaussian(s, epsilon=float(self.settings.outliers), dim=rows_per_point)
+        w = model.responsibilities(rn)
+        factor = model.stiffness(rn) * s**2
+        return np.repeat(factor, rows_per_point), int(np.sum(w < 0.5))
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_arrays(self) -> dict:
@@ -321,11 +332,10 @@ class Fuser:
             return dict(built=np.array(0), frames_done=np.array(self.frames_done),
                         time=np.array(np.nan if self.time is None else self.time))
         snap = self.kf.snapshot()
+        snap.pop("information")  # a string (always 'diagonal' here): not storable without pickle
         out = {f"kf_{k}": np.asarray(v) for k, v in snap.items()}
         out.update(built=np.array(1), lam_density=np.array(self._density()), frames_done=np.array(self.frames_done),
                    time=np.array(self.time), rng_state=np.frombuffer(repr(self._rng.bit_generator.state).encode(), np.uint8))
-        if self._robust is not None:
-            out.update({f"robust_{k}": np.asarray(v) for k, v in self._robust.state().items()})
         return out
 
     def _density(self) -> float:
@@ -341,10 +351,7 @@ class Fuser:
         if int(arrays["built"]) == 0:
             return
         self._build(float(arrays["lam_density"]))
-        self.kf.restore({k[3:]: np.array(v) for k, v in arrays.items() if k.startswith("kf_")})
+        snap = {k[3:]: np.array(v) for k, v in arrays.items() if k.startswith("kf_")}
+        snap["information"] = np.array(self.kf.information)
+        self.kf.restore(snap)
         self._rng.bit_generator.state = ast.literal_eval(bytes(arrays["rng_state"]).decode())
-        rob = {k[7:]: np.array(v) for k, v in arrays.items() if k.startswith("robust_")}
-        if rob:
-            from .robust import ContaminatedGaussian
-
-            self._robust = ContaminatedGaussian.from_state(rob)

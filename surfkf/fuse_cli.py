@@ -141,6 +141,7 @@ class _Terminate(Exception):
 
 def run_fuse(args) -> int:
     from .cli import Progress, _log
+    from .fit import fit_surface
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
     from .surface import TriMesh
@@ -176,6 +177,12 @@ def run_fuse(args) -> int:
         outdir.mkdir(parents=True, exist_ok=True)
         P0, origins = _preview(seq, args.sigma)
         template = make_template(args.template, P0, resolution=args.resolution, origins=origins)
+        if args.template in ("auto", "sphere", "plane"):
+            # A generated template is first fitted (robustly) to the first frames, so the filter
+            # starts near the data and its rest shape is the object as first seen.
+            s0 = args.sigma if args.sigma is not None else (seq[0].sigma or 0.001)
+            template = fit_surface(P0, s0, template, prior=settings.prior, smoothing=settings.smoothing,
+                                   outliers=settings.outliers, max_iterations=40).mesh
         fuser = Fuser(template, settings)
     if args.save_frames:
         (outdir / "frames").mkdir(parents=True, exist_ok=True)

@@ -385,6 +385,80 @@ class InformationKalmanFilter:
             return sp.csr_matrix(self._Ks_dense + self._Sd)
         return (self.K_s + self.time_varying_information()).tocsr()
 
+    def prepare_solver(self, A) -> None:
+        """Build the update solver's multigrid hierarchy on ``A`` now (instead of on the first frame).
+
+        Every later :meth:`update` reuses its interpolation (:meth:`MapSolver.update`).  Building it
+        on a data-independent matrix (e.g. ``K_s`` plus a typical data diagonal) makes the solves a
+        deterministic function of the filter state, so a run resumed from a checkpoint repeats an
+        uninterrupted one bit for bit.
+        """
+        self._solver = MapSolver(A, **self._solver_options)
+
+    def snapshot(self) -> dict:
+        """The filter's time-varying state as a dict of plain numpy arrays (copies).
+
+        Enough, together with the constructor arguments, to continue exactly where the filter
+        was: for checkpoints (``numpy.savez``-able) and to undo an :meth:`update` while iterating a
+        linearization.  Keys: ``information`` (the mode), ``state`` (mean, ``(N,)`` or ``(N, k)``)
+        and ``s`` (diagonal), ``S_data``/``S_indices``/``S_indptr`` (sparse) or ``S`` (dense).
+        """
+        out = {"information": np.array(self.information), "state": self._x.copy()}
+        if self.information == "diagonal":
+            out["s"] = self._s.copy()
+        elif self.information == "sparse":
+            S = self._Sp.tocsr()
+            out.update(S_data=S.data.copy(), S_indices=S.indices.copy(), S_indptr=S.indptr.copy())
+        else:
+            out["S"] = self._Sd.copy()
+        return out
+
+    def restore(self, snapshot) -> None:
+        """Return to a :meth:`snapshot` (possibly loaded back from an ``.npz`` file).
+
+        The multigrid hierarchy is kept (same unknowns), so later solves agree with an
+        uninterrupted run to the solver tolerance (exactly for direct solves).
+
+        Raises
+        ------
+        InputError
+            The snapshot is from a filter with another mode, size or column count.
+        """
+        try:
+            mode = str(np.asarray(snapshot["information"]))
+            x = np.array(snapshot["state"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"snapshot: not a filter snapshot ({exc!r})") from None
+        if mode != self.information:
+            raise InputError(f"snapshot: taken in information={mode!r}, this filter is {self.information!r}")
+        if x.shape != self._x.shape or not np.isfinite(x).all():
+            raise InputError(f"snapshot: state has shape {x.shape}, expected {self._x.shape} (finite)")
+        try:
+            if mode == "diagonal":
+                S = np.array(snapshot["s"], dtype=np.float64)
+                ok = S.shape == (self.n,) and np.isfinite(S).all() and (S >= 0).all()
+            elif mode == "sparse":
+                S = sp.csr_matrix(
+                    (np.array(snapshot["S_data"], dtype=np.float64), np.array(snapshot["S_indices"]),
+                     np.array(snapshot["S_indptr"])),
+                    shape=(self.n, self.n),
+                )
+                ok = bool(np.isfinite(S.data).all())
+            else:
+                S = np.array(snapshot["S"], dtype=np.float64)
+                ok = S.shape == (self._N, self._N) and np.isfinite(S).all()
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"snapshot: information part missing or malformed ({exc!r})") from None
+        if not ok:
+            raise InputError("snapshot: information part has the wrong shape or non-finite/negative values")
+        self._x = x
+        if mode == "diagonal":
+            self._s = S
+        elif mode == "sparse":
+            self._Sp = S
+        else:
+            self._Sd = S
+
     # -- the filter -------------------------------------------------------------------------
 
     def predict(self, dt) -> None:

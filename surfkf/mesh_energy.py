@@ -272,16 +272,15 @@ def _vertex_weights(loc: str, w: np.ndarray, geo: _Geometry, active: np.ndarray)
 def _tangent_frames(geo: _Geometry) -> np.ndarray:
     """Orthonormal bases ``T : (n, 3, 2)`` of each vertex's tangent plane.
 
-    The plane normal is the dominant eigenvector of ``sum_f A_f n_f n_f^T`` over the vertex's
-    faces, which ignores face orientation (scanned meshes are not always consistently oriented).
-    On a flat mesh the frame spans exactly the mesh plane.
+    The plane is orthogonal to the dominant eigenvector of ``sum_f A_f n_f n_f^T`` over the
+    vertex's faces: the area-weighted normal direction, but independent of face orientation
+    (scanned meshes are not always consistently oriented).  On a flat mesh it is the mesh plane.
     """
     nn = np.einsum("fi,fj->fij", geo.N, geo.N) * (0.5 * geo._inv_dblA)[:, None, None]  # A n n^T
     C = np.empty((geo.n, 3, 3))
     for i in range(3):
         for j in range(i, 3):
-            # bincount instead of np.add.at: the latter is very slow on millions of rows.
-            C[:, i, j] = C[:, j, i] = geo.vertex_sum(nn[:, i, j])
+            C[:, i, j] = C[:, j, i] = geo.vertex_sum(nn[:, i, j])  # bincount: np.add.at is slow
     _, vecs = np.linalg.eigh(C)  # ascending eigenvalues: the two smallest span the tangent plane
     return vecs[:, :, :2]
 
@@ -537,16 +536,17 @@ def thin_plate_energy(V, F, weights=None, kind: str = "auto", *, weights_at: str
         ``M_k`` the mixed-Voronoi area and ``Hess_k u`` the Hessian of the least-squares
         quadratic ``u_k + g.xi + xi^T H xi / 2`` through ``u_k`` fitted to the values on a patch
         around ``k``, in coordinates ``xi`` of the vertex's tangent plane.  The patch is the
-        1-ring, grown to the 2- or 3-ring where that does not determine a quadratic well (low
-        valence, boundary and corner vertices).  The fit reproduces quadratics exactly, so on
-        any flat mesh, with or without boundary and however irregular, affine functions have
-        zero energy exactly and a quadratic's energy is exact; on a flat triangulated square the
-        null space is exactly {1, x, y}.  On curved surfaces it approximates the covariant
-        Hessian (on the unit sphere, ``u = z`` converges to ``integral |Hess z|^2 = 8 pi / 3``).
-        Measured: second-order convergence for smooth ``u`` on flat squares (regular and
-        jittered) and on spheres.  (The lumped-mass mixed FEM of Stein et al. kills affine
-        functions too, but with lumped mass its energy does not converge on irregular meshes.)
-        A vertex whose 3-ring still does not determine a quadratic carries no molecule.
+        1-ring, grown to the 2- or 3-ring where that does not determine a quadratic well
+        (boundary and corner vertices, low valence, skinny neighbourhoods); a vertex whose 3-ring
+        still does not determine one carries no molecule.  The fit reproduces quadratics
+        exactly, so on any flat mesh, with or without boundary and however irregular, affine
+        functions have zero energy and a quadratic's energy is exact (up to rounding); on a flat
+        triangulated square the null space is exactly {1, x, y}.  On curved surfaces it
+        approximates the covariant Hessian (on the unit sphere ``u = z`` converges to
+        ``integral |Hess z|^2 = 8 pi / 3``).  Measured: O(h^2) energy error for smooth ``u`` on
+        regular and jittered flat squares and on icospheres, at least O(h) on random Delaunay
+        triangulations.  (The lumped-mass mixed FEM of Stein et al. also kills affine functions
+        but its energy does not converge on irregular meshes; the fit is our replacement.)
 
         ``"auto"``: ``"bilaplacian"`` if the mesh has no boundary edge, else ``"hessian"``.
     weights_at : {"auto", "faces", "vertices"}
@@ -589,9 +589,10 @@ def thin_plate_energy(V, F, weights=None, kind: str = "auto", *, weights_at: str
     return _symmetric_csr(Hs.T @ Hs)
 
 
-# Relative pivot (1 - R^2 of each design column on the previous ones) below which a patch does
-# not determine a quadratic well and is grown by one ring.
-_FIT_PIVOT_RTOL = 1e-4
+# A patch whose normal matrix has 25 / (tr G tr G^-1) (~ 1 / condition number) below this does not
+# determine a quadratic well and is grown by one ring; the last ring only needs to be non-singular.
+_FIT_WELLPOSED = 1e-2
+_FIT_WELLPOSED_LAST = 1e-10
 _FIT_MAX_RINGS = 3
 
 
@@ -619,8 +620,8 @@ def _fitted_hessian(V: np.ndarray, geo: _Geometry, active: np.ndarray, rows_want
             group = np.flatnonzero(sizes == s)
             k = pending[group]
             P = patch.indices[patch.indptr[group][:, None] + np.arange(s)]  # (b, s), self included
-            coef, pivot = _quadratic_fit_rows(V, T, k, P)
-            ok = pivot > (_FIT_PIVOT_RTOL if ring < _FIT_MAX_RINGS else 1e-10)
+            coef, wellposed = _quadratic_fit_rows(V, T, k, P)
+            ok = wellposed > (_FIT_WELLPOSED if ring < _FIT_MAX_RINGS else _FIT_WELLPOSED_LAST)
             if not ok.any():
                 continue
             done[group[ok]] = True
@@ -642,9 +643,14 @@ def _fitted_hessian(V: np.ndarray, geo: _Geometry, active: np.ndarray, rows_want
 def _quadratic_fit_rows(V, T, k, P):
     """Batched least-squares fit of ``u_P - u_k ~ g.xi + xi^T H xi / 2`` on patches ``P``.
 
-    Returns ``coef : (b, 3, s)`` with ``(H_11, sqrt(2) H_12, H_22) = coef @ (u_P - u_k)`` and the
-    smallest relative pivot ``(b,)`` of the normal equations (0: the patch determines no quadratic).
-    Works on per-column ``(b, s)`` arrays: far faster than einsum over tiny trailing axes.
+    Returns ``coef : (b, 3, s)`` with ``(H_11, sqrt(2) H_12, H_22) = coef @ (u_P - u_k)`` and a
+    well-posedness measure ``(b,)`` of the normal matrix ``G``: ``25 / (tr G tr G^-1)``, which lies
+    within a factor 5 of ``1 / cond(G)`` (1: perfectly conditioned, 0: the patch determines no
+    quadratic).  The design columns
+    ``(x, y, x^2/2, xy/sqrt(2), y^2/2)`` are an orthonormal parametrisation of (gradient, Hessian),
+    so rotating the tangent frame changes ``G`` by an orthogonal similarity and leaves the measure
+    -- hence the choice of patch -- invariant.  Works on per-column ``(b, s)`` arrays: far faster
+    than einsum over tiny trailing axes.
     """
     d = V[P] - V[k][:, None, :]  # (b, s, 3)
     Tk = T[k]
@@ -653,43 +659,46 @@ def _quadratic_fit_rows(V, T, k, P):
     r2 = (x * x + y * y).max(axis=1)
     r2 = np.where(r2 > 0, r2, 1.0)
     inv_r = 1.0 / np.sqrt(r2)[:, None]
-    x, y = x * inv_r, y * inv_r  # scaled so the design is O(1)
-    D = [x, y, 0.5 * x * x, x * y, 0.5 * y * y]  # design columns; the self row is 0
+    x, y = x * inv_r, y * inv_r  # scaled by the (rotation-invariant) patch radius: G is O(1)
+    D = [x, y, 0.5 * x * x, np.sqrt(0.5) * x * y, 0.5 * y * y]  # the self row is 0
     G = [[None] * 5 for _ in range(5)]
     for a in range(5):
         for b in range(a, 5):
             G[a][b] = G[b][a] = np.einsum("bs,bs->b", D[a], D[b])
-    L, dinv, pivot = _ldl(G)
+    L, dpiv, dinv = _ldl(G)
     coef = np.empty((k.size, 3, P.shape[1]))
-    for c in range(3):
-        X = _ldl_solve_unit(L, dinv, 2 + c)  # column 2 + c of G^-1: a Hessian coefficient
-        coef[:, c] = sum(X[a][:, None] * D[a] for a in range(5)) / r2[:, None]
-    coef[:, 1] *= np.sqrt(2.0)
-    return coef, pivot
+    trace_inv = np.zeros(k.size)
+    for c in range(5):
+        X = _ldl_solve_unit(L, dinv, c)  # column c of G^-1
+        trace_inv += X[c]
+        if c >= 2:  # the Hessian coefficients
+            coef[:, c - 2] = sum(X[a][:, None] * D[a] for a in range(5)) / r2[:, None]
+    trace = sum(G[a][a] for a in range(5))
+    singular = (np.stack(dinv) == 0).any(axis=0)
+    wellposed = np.where(singular | (trace <= 0), 0.0, 25.0 / np.where(singular, 1.0, trace * trace_inv))
+    return coef, np.clip(wellposed, 0.0, 1.0)
 
 
 def _ldl(G):
     """Unrolled LDL^T of a stack of small symmetric PSD matrices given entry-wise (``G[i][j]``
     are ``(b,)`` arrays).  numpy's batched LAPACK costs microseconds per 5x5; this nanoseconds.
 
-    Returns the unit lower factor ``L[i][j]``, inverse pivots (0 where a pivot vanished, which
-    zeroes that unknown) and the smallest pivot ratio ``d_j / G_jj`` (0 where ``G`` is singular).
+    Returns the unit lower factor ``L[i][j]``, the pivots ``d`` and inverse pivots (0 where a
+    pivot vanished, which zeroes that unknown).
     """
     p = len(G)
     L = [[None] * p for _ in range(p)]
     d, dinv = [None] * p, [None] * p
-    ratio = np.ones_like(G[0][0])
     for j in range(p):
         gjj = G[j][j]
         dj = gjj - sum((L[j][q] ** 2 * d[q] for q in range(j)), np.zeros_like(gjj))
         good = (gjj > 0) & (dj > 1e-14 * gjj)
-        ratio = np.minimum(ratio, np.where(good, dj / np.where(good, gjj, 1.0), 0.0))
         d[j] = np.where(good, dj, 0.0)
         dinv[j] = np.where(good, 1.0 / np.where(good, dj, 1.0), 0.0)
         for i in range(j + 1, p):
             num = G[i][j] - sum((L[i][q] * L[j][q] * d[q] for q in range(j)), np.zeros_like(gjj))
             L[i][j] = num * dinv[j]
-    return L, dinv, ratio
+    return L, d, dinv
 
 
 def _ldl_solve_unit(L, dinv, c):

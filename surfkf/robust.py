@@ -188,6 +188,15 @@ class ContaminatedGaussian:
         """The same model with another inlier sigma (e.g. a rescaled one)."""
         return ContaminatedGaussian(sigma1, self.sigma2, self.epsilon, self.dim)
 
+    @classmethod
+    def auto(cls, residuals, sigma=None, *, extent=None, dim: int = 1) -> "ContaminatedGaussian":
+        """A model fitted to residuals with the defaults of :func:`estimate_parameters`.
+
+        Needs no tuning: ``sigma1`` from ``sigma`` (or the MAD of the residuals) times an EM
+        scale, ``epsilon`` from 0.05 by EM, ``sigma2`` by EM within ``[10 sigma1, extent]``.
+        """
+        return estimate_parameters(residuals, sigma, dim=dim, extent=extent).model
+
 
 # --------------------------------------------------------------------------------------------
 # parameter estimation
@@ -242,7 +251,7 @@ def estimate_parameters(
     extent: float | None = None,
     fit_scale: bool = True,
     fit_epsilon: bool = True,
-    scale_bounds=(0.5, 20.0),
+    scale_bounds=None,
     epsilon_bounds=(1e-3, 0.5),
     max_iterations: int = 200,
     tol: float = 1e-10,
@@ -276,10 +285,13 @@ def estimate_parameters(
     fit_scale, fit_epsilon : bool
         Whether EM updates the factor on ``sigma`` and ``epsilon`` (otherwise they stay at their
         initial values: 1 (or the MAD scale) and ``epsilon``).
-    scale_bounds : (2,) float
-        Bounds of ``scale`` relative to ``sigma``.  The generous upper bound lets the first
-        iterations of a fit from a distant template treat the misfit as noise (a graduated,
-        non-convex start); freeze the estimate once the surface has reached the data.
+    scale_bounds : (2,) float, optional
+        Bounds of ``scale``.  Default ``(1, 20)`` with ``sigma`` given -- the stated noise is a
+        floor: a narrower inlier core than the sensor's would reject genuine inliers -- and
+        ``(0.1, 10)`` around the MAD scale without.  The upper bound lets the first iterations
+        of a fit treat the misfit as noise; a fit anneals the lower bound (graduated
+        non-convexity, see ``docs/measurements.md``) and freezes the estimate once the surface
+        has reached the data.
     epsilon_bounds : (2,) float
         Bounds of ``epsilon``.
     max_iterations : int
@@ -304,7 +316,11 @@ def estimate_parameters(
         raise InputError(f"dim: expected 1, 2 or 3, got {dim!r}")
     r = np.abs(r)
     m = r.size
+    if scale_bounds is None:
+        scale_bounds = (1.0, 20.0) if sigma is not None else (0.1, 10.0)
     slo, shi = _bounds(scale_bounds, "scale_bounds")
+    if slo <= 0:
+        raise InputError(f"scale_bounds: the lower bound must be > 0, got {scale_bounds!r}")
     elo, ehi = _bounds(epsilon_bounds, "epsilon_bounds")
     if ehi >= 1:
         raise InputError(f"epsilon_bounds: upper bound must be < 1, got {ehi}")

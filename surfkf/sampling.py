@@ -112,7 +112,7 @@ class LDLFactor:
     Raises
     ------
     InputError
-        ``A`` is singular or not positive definite (a pivot ``<= 0``).
+        ``A`` is singular or not positive definite (a pivot ``<= 1e-11`` times its diagonal entry).
     """
 
     def __init__(self, A):
@@ -128,10 +128,17 @@ class LDLFactor:
         except RuntimeError as exc:  # "Factor is exactly singular"
             raise InputError(f"A: sparse factorization failed ({exc}); A must be positive definite") from None
         d = lu.U.diagonal()
-        if not np.array_equal(lu.perm_r, lu.perm_c) or not (d > 0).all() or not np.isfinite(d).all():
+        # A pivot never exceeds its row's diagonal entry; rounding turns the zero pivot of a
+        # singular PSD matrix into ~1e-15..1e-12 of it, genuine SPD systems stay far above 1e-11.
+        diag = A.diagonal()[np.argsort(lu.perm_c)]  # A's diagonal in the factored order
+        if (
+            not np.array_equal(lu.perm_r, lu.perm_c)
+            or not np.isfinite(d).all()
+            or not (d > 1e-11 * np.abs(diag)).all()
+        ):
             raise InputError(
-                f"A: not positive definite (smallest LDL^T pivot {float(np.min(d)):.3g}); "
-                "add data or a null-space constraint"
+                f"A: not positive definite (smallest LDL^T pivot {float(np.min(d)):.3g}, largest "
+                f"{float(np.max(d)):.3g}); add data or a null-space constraint"
             )
         self.n = n
         self._lu = lu

@@ -31,33 +31,44 @@ edge length -- no quadrature points need to resolve the Gaussian.
 
 *Neighbourhood.*  Only the ``k`` triangles whose centroids are nearest to the closest surface
 point of ``d_i`` are summed (a scipy ``cKDTree``; the closest triangle is always included; memory
-``O(m k)``, no ``m x n`` matrices).  Triangles whose upper bound ``phi_1(h) Phi(-dist/sigma)``
-is below ``e^-40`` times the best triangle's exact contribution are dropped as negligible.  The
-truncation is reported per point as ``coverage = sum_j M_ij`` (1 on a flat surface when the
-neighbourhood holds all the Gaussian's mass: choose ``k`` so the neighbourhood spans ~4 sigma;
-``k='auto'`` does).
+``O(m k)``, no ``m x n`` matrices; points are processed in blocks of ``CHUNK``).  Triangles whose
+upper bound ``phi_1(h) Phi(-D)`` (``D`` the in-plane distance from the foot to the triangle) is
+below ``e^-40`` times the best triangle's exact contribution are dropped as negligible.
+``k='auto'`` (:func:`auto_k`) sizes the neighbourhood to a disc of 4 sigma plus one edge length:
+8 triangles when sigma is well below the edge length, at most 64.  ``stats.mass = sum_j M_ij``
+reports what each point saw.  Where a triangle's mass underflows (the foot more than ~37 sigma
+away in its plane: points far beyond an open surface's edge) ``Phi(-D)`` replaces it.
 
-*Limits.*  On a plane, ``sum_j I_ij = phi_1(h_i)``: the slippery energy is *exactly* the
-point-to-plane energy ``h_i^2 / (2 sigma^2) + log(sqrt(2 pi) sigma)`` -- the 1-D density of
-:class:`surfkf.robust.ContaminatedGaussian` with ``dim=1`` -- and a tangential shift of the surface
-exerts no force.  On a curved or bounded surface the two differ by ``O(sigma / R)`` and near
-boundaries (where the slippery spring rightly pulls the border towards the data).
+*Limits and mesh effects.*  On a plane, ``sum_j I_ij = phi_1(h_i)``: the slippery energy is
+*exactly* the point-to-plane energy ``h_i^2 / (2 sigma^2) + log(sqrt(2 pi) sigma)`` -- the 1-D
+density of :class:`surfkf.robust.ContaminatedGaussian` with ``dim=1`` -- and a tangential shift of
+the surface exerts no force.  As the kernel narrows, the EM quadratic of an interior point tends
+to the point-to-plane one as ``(sigma / edge)^2`` and boundary effects vanish in proportion to
+``sigma / extent``.  Near a boundary the integral sees less surface, so the slippery spring pulls
+the border towards the data.  The mesh is piecewise planar: a point at height ``h`` above a
+convex edge (bend ``alpha``) has its feet on the two planes pushed apart by ``~h alpha`` and sees a
+mass ``~1 - 0.4 h alpha / sigma`` (below a concave edge, more): a small, real property of the
+piecewise-planar surface (``mass`` >= 0.92 on a 10k-vertex sphere of 0.1 m with 0.5 mm noise).
 
 EM (majorize-minimize)
 ----------------------
 E-step: the soft attachments ``a_ij = I_ij / sum_j' I_ij'`` (the posterior that ``d_i`` came from
 triangle ``j``) and, within each triangle, the posterior mean ``ybar_ij`` and covariance ``C_ij``
-of the barycentric coordinates.  Jensen's inequality gives, for any surface ``v``,
+of the barycentric coordinates (from the truncated Gaussian's moments).  Jensen's inequality
+gives, for any surface ``v`` (with the parameter measure fixed),
 
-    E_i(v) <= sum_j a_ij [ |d_i - v(ybar_ij)|^2 + sum_kl C_ij,kl V_k . V_l ] / (2 sigma^2) + const,
+    E_i(v) <= sum_j a_ij E_q|d_i - v(y)|^2 / (2 sigma^2) + const
+            = sum_j a_ij [ |d_i - v(ybar_ij)|^2 + sum_kl C_ij,kl V_k . V_l ] / (2 sigma^2) + const,
 
 equal at the linearization surface.  The M-step is therefore the spring problem with ``d_i``
-attached to *several* surface points ``ybar_ij`` with stiffnesses ``a_ij / sigma^2`` (3 rows each)
-plus the within-triangle spread (6 rows each, zero target: a weak shrinking term of relative size
-``(sigma / edge)^2``; ``variance=False`` drops it, giving 3 rows per pair but no exact bound).
-With a contaminated kernel the outlier component is a fixed spring at the closest point with
-stiffness ``a_out / sigma2^2`` (its broad density is not localized on the surface: it is the
-1-D density of the closest distance, as in :mod:`surfkf.robust`).
+attached to *several* surface points ``ybar_ij`` with stiffnesses ``a_ij / sigma^2``, plus the
+within-triangle spread (a weak shrinking term of relative size ``(sigma / edge)^2``).  In the
+offset parameterization each pair's term is a 3x3 quadratic in its triangle's offsets; it is
+returned as its Cholesky factor, 3 whitened rows per pair, whose normal equations are exactly
+those of the springs.  With a contaminated kernel the outlier component is a fixed spring at the
+closest point with stiffness ``a_out / sigma2^2`` (its broad density is not localized on the
+surface: it is the 1-D density of the closest distance, as in :mod:`surfkf.robust`).  Solving the
+M-step can only lower the energy (up to the neighbourhood truncation and ``stats.dropped``).
 
 References
 ----------
@@ -128,6 +139,53 @@ def _owen_diff(p, tA, tB):
     return out
 
 
+def _edge_moments(rho, tA, tB, ne, te, moments: bool):
+    """Gaussian mass (and moments) of triangles given by their edges.
+
+    ``rho, tA, tB : (p, 3)``: per edge, the signed distance of its line from the origin (> 0 when
+    the origin is on the inner side) and its end coordinates along the unit tangent ``te``;
+    ``ne, te : (p, 3, 2)`` outward normals and tangents.  All lengths in sigma units.
+    """
+    p = np.abs(rho)
+    live = p > 0
+    dT = np.zeros_like(p)
+    if live.any():
+        dT[live] = _owen_diff(p[live], tA[live], tB[live])
+    # Winding number of the origin: 1 inside, 0 outside, the subtended angle / 2 pi on the
+    # boundary (an edge through the origin contributes nothing there).
+    wind = (rho > 0).all(axis=1).astype(np.float64)
+    edge = ~(rho < 0).any(axis=1) & ~(rho > 0).all(axis=1)
+    if edge.any():
+        r_, a_, b_ = rho[edge], tA[edge], tB[edge]
+        ang = np.where(r_ > 0, np.arctan2(r_ * (b_ - a_), r_ * r_ + a_ * b_), 0.0)
+        wind[edge] = ang.sum(axis=1) / (2.0 * np.pi)
+    M = np.clip(wind - (np.sign(rho) * dT).sum(axis=1), 0.0, 1.0)
+    if not moments:
+        return M, None, None
+    pr = _phi(rho)
+    J0 = pr * _ndtr_diff(tA, tB)  # int phi ds along the edge
+    J1 = pr * (_phi(tA) - _phi(tB))  # int tau phi ds
+    m1 = -(J0[..., None] * ne).sum(axis=1)
+    w = rho[..., None] * ne * J0[..., None] + te * J1[..., None]  # int u phi ds
+    m2 = -np.matmul(np.swapaxes(w, 1, 2), ne)
+    m2[:, 0, 0] += M
+    m2[:, 1, 1] += M
+    m2 = 0.5 * (m2 + np.swapaxes(m2, 1, 2))
+    return M, m1, m2
+
+
+def _edges_of(U):
+    """Edge parameters ``(rho, tA, tB, ne, te)`` of triangles ``U : (p, 3, 2)`` about the origin."""
+    A = U
+    E = np.roll(U, -1, axis=1) - A
+    L = np.linalg.norm(E, axis=2)
+    te = E / np.where(L > 0, L, 1.0)[..., None]
+    ne = np.stack([te[..., 1], -te[..., 0]], axis=-1)
+    rho = np.einsum("pec,pec->pe", A, ne)  # signed distance of the edge line, > 0 inside
+    tA = np.einsum("pec,pec->pe", A, te)
+    return rho, tA, tA + L, ne, te
+
+
 def gaussian_triangle_moments(U, *, moments: bool = True):
     """Mass and moments of the standard 2-D normal over triangles.
 
@@ -137,65 +195,29 @@ def gaussian_triangle_moments(U, *, moments: bool = True):
         Triangle vertices (counter-clockwise), in units of sigma, relative to the Gaussian's
         centre.
     moments : bool
-        Also return the first and second moments.
+        Also compute the first and second moments (else they are ``None``).
 
     Returns
     -------
     M : (p,) float64
         ``int_T phi_2(u) du`` (in ``[0, 1]``).
-    m1 : (p, 2) float64
-        ``int_T u phi_2(u) du`` (only with ``moments=True``).
-    m2 : (p, 2, 2) float64
-        ``int_T u u^T phi_2(u) du`` (only with ``moments=True``).
+    m1 : (p, 2) float64 or None
+        ``int_T u phi_2(u) du``.
+    m2 : (p, 2, 2) float64 or None
+        ``int_T u u^T phi_2(u) du``.
 
     Notes
     -----
     The mass is ``[origin inside] - sum_e s_e (T(p_e, tB_e/p_e) - T(p_e, tA_e/p_e))`` over the
     edges (``p_e`` distance of the edge line from the origin, ``tA, tB`` the edge's end
-    coordinates along it, ``s_e`` the side of the origin, ``T`` Owen's function); moments follow
-    from ``int_T grad phi = oint phi n ds``.  Degenerate (zero-length) edges contribute nothing.
+    coordinates along it, ``s_e`` the side of the origin, ``T`` Owen's function); the moments
+    follow from ``int_T grad phi = oint phi n ds`` (divergence theorem).  Degenerate
+    (zero-length) edges contribute nothing.
     """
     U = np.asarray(U, dtype=np.float64)
-    A = U
-    B = np.roll(U, -1, axis=1)
-    E = B - A
-    L = np.linalg.norm(E, axis=2)
-    good = L > 0
-    t = E / np.where(good, L, 1.0)[..., None]
-    n = np.stack([t[..., 1], -t[..., 0]], axis=-1)  # outward normals of a ccw triangle
-    cross = A[..., 0] * B[..., 1] - A[..., 1] * B[..., 0]
-    rho = np.where(good, cross / np.where(good, L, 1.0), 0.0)  # > 0: origin on the inner side
-    tA = np.einsum("pec,pec->pe", A, t)
-    tB = np.einsum("pec,pec->pe", B, t)
-    p = np.abs(rho)
-    live = good & (p > 0)
-    dT = np.zeros_like(p)
-    if live.any():
-        dT[live] = _owen_diff(p[live], tA[live], tB[live])
-    inside = (rho > 0).all(axis=1)
-    M = inside.astype(np.float64) - (np.sign(rho) * dT).sum(axis=1)
-    M = np.clip(M, 0.0, 1.0)
-    if not moments:
-        return M
-    pr = _phi(rho) * good
-    J0 = pr * _ndtr_diff(tA, tB)  # int phi along the edge
-    J1 = pr * (_phi(tA) - _phi(tB))  # int tau phi along the edge
-    m1 = -np.einsum("pe,pec->pc", J0, n)
-    w = rho[..., None] * n * J0[..., None] + t * J1[..., None]  # int u phi along the edge
-    m2 = M[:, None, None] * np.eye(2) - np.einsum("pea,peb->pab", w, n)
-    m2 = 0.5 * (m2 + np.swapaxes(m2, 1, 2))
-    return M, m1, m2
-
-
-def _distance_to_triangle_2d(U):
-    """Distance from the origin to each triangle ``U : (p, 3, 2)`` (0 inside)."""
-    A = U
-    E = np.roll(U, -1, axis=1) - A
-    ee = np.einsum("pec,pec->pe", E, E)
-    s = np.clip(np.einsum("pec,pec->pe", -A, E) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
-    d = np.linalg.norm(A + s[..., None] * E, axis=2).min(axis=1)
-    cross = A[..., 0] * E[..., 1] - A[..., 1] * E[..., 0]
-    return np.where((cross > 0).all(axis=1), 0.0, d)
+    if U.ndim != 3 or U.shape[1:] != (3, 2):
+        raise InputError(f"U: expected shape (p, 3, 2), got {U.shape}")
+    return _edge_moments(*_edges_of(U), moments)
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,24 +234,29 @@ class SlipperyStats:
         Discretized eq. (37) summed over the points (the true data energy at this surface).
     constant : float
         ``energy - measurement.energy()``; ``measurement.energy(delta) + constant`` majorizes
-        the data energy (equality at ``delta = 0``).
+        the data energy (equal at ``delta = 0``, up to ``dropped``).
     energies : (m,) float64
         Per-point energies ``E_i``.
     faces : (m, k) int64
-        Neighbourhood triangles of each point (``-1`` where dropped as negligible).
+        Neighbourhood triangles of each point (``-1`` where negligible).
     responsibilities : (m, k) float64
-        Soft attachments ``a_ij`` (rows sum to ``1 - outlier``).
+        Soft attachments ``a_ij`` (each row sums to ``1 - outlier``).
     outlier : (m,) float64
         Outlier responsibility (contaminated kernel; zeros for the Gaussian kernel).
-    coverage : (m,) float64
-        ``sum_j M_ij``: Gaussian mass inside the neighbourhood (~1 when ``k`` suffices on a
-        smooth surface).
+    mass : (m,) float64
+        ``sum_j M_ij``, the in-plane Gaussian mass seen by the point: 1 on a plane when the
+        neighbourhood is large enough; below 1 near boundaries, above convex edges of the
+        piecewise-planar surface (a point off the surface sees less area there) or when ``k`` is
+        too small.
     distances : (m,) float64
         Closest-point distances.
     k : int
         Neighbourhood size used.
     n_pairs : int
         Point-triangle pairs carrying rows in the measurement.
+    dropped : float
+        Total responsibility of pairs below ``prune`` (no rows); the majorizer may exceed the
+        energy by at most about this much.
     """
 
     energy: float
@@ -238,10 +265,11 @@ class SlipperyStats:
     faces: np.ndarray
     responsibilities: np.ndarray
     outlier: np.ndarray
-    coverage: np.ndarray
+    mass: np.ndarray
     distances: np.ndarray
     k: int
     n_pairs: int
+    dropped: float
 
 
 def auto_k(mesh: TriMesh, sigma, *, radius: float = 4.0, lo: int = 8, hi: int = 64) -> int:
@@ -262,91 +290,146 @@ def _resolve_kernel(kernel, sigma, m):
         if kernel.dim != 1:
             raise InputError("kernel: a slippery spring integrates a 3-D Gaussian over the surface, "
                              f"which is the dim=1 residual density; got dim={kernel.dim}")
-        s1 = np.broadcast_to(kernel.sigma1, (m,)).astype(np.float64)
+        try:
+            s1 = np.array(np.broadcast_to(kernel.sigma1, (m,)), dtype=np.float64)
+        except ValueError:
+            raise InputError(f"kernel.sigma1: expected a scalar or shape ({m},), got {kernel.sigma1.shape}") from None
         if sigma is not None and not np.allclose(as_sigma(sigma, m), s1, rtol=1e-12, atol=0):
             raise InputError("sigma: differs from kernel.sigma1; pass sigma=None with a model kernel")
         return s1, kernel
     if sigma is None:
         raise InputError("sigma: required unless kernel is a ContaminatedGaussian")
     s1 = as_sigma(sigma, m)
-    if kernel == "gaussian":
+    if isinstance(kernel, str) and kernel == "gaussian":
         return s1, None
-    if kernel == "contaminated":
+    if isinstance(kernel, str) and kernel == "contaminated":
         return s1, ContaminatedGaussian(s1)
     raise InputError(f"kernel: expected 'gaussian', 'contaminated' or a ContaminatedGaussian, got {kernel!r}")
 
 
-def _centroid_tree(mesh: TriMesh):
-    from scipy.spatial import cKDTree
+@dataclass
+class _Faces:
+    """Per-triangle frames: origin ``o`` (vertex 0), axes ``e1, e2``, normal ``n``, 2-D edges."""
 
-    return cKDTree(mesh.V[mesh.F].mean(axis=1))
+    o: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    n: np.ndarray
+    ok: np.ndarray
+    c_rho: np.ndarray  # (t, 3): A_e . n_e
+    c_tau: np.ndarray  # (t, 3): A_e . t_e
+    L: np.ndarray  # (t, 3) edge lengths
+    ne: np.ndarray  # (t, 3, 2)
+    te: np.ndarray  # (t, 3, 2)
+    Lmap: np.ndarray  # (t, 3, 2): barycentric = [1, 0, 0] + Lmap @ y
+
+
+def _face_frames(mesh: TriMesh) -> _Faces:
+    V, F = mesh.V, mesh.F
+    o = V[F[:, 0]]
+    e1 = V[F[:, 1]] - o
+    l1 = np.linalg.norm(e1, axis=1)
+    n = mesh.face_normals
+    ok = (l1 > 0) & (mesh.face_areas > 0)
+    e1 = e1 / np.where(ok, l1, 1.0)[:, None]
+    e2 = np.cross(n, e1)
+    c = V[F[:, 2]] - o
+    cx, cy = np.einsum("tc,tc->t", c, e1), np.einsum("tc,tc->t", c, e2)
+    P2 = np.zeros((F.shape[0], 3, 2))
+    P2[:, 1, 0] = l1
+    P2[:, 2, 0], P2[:, 2, 1] = cx, cy
+    E = np.roll(P2, -1, axis=1) - P2
+    L = np.linalg.norm(E, axis=2)
+    te = E / np.where(L > 0, L, 1.0)[..., None]
+    ne = np.stack([te[..., 1], -te[..., 0]], axis=-1)
+    bx = np.where(ok, l1, 1.0)
+    cy_ = np.where(ok, cy, 1.0)
+    Ginv = np.zeros((F.shape[0], 2, 2))
+    Ginv[:, 0, 0] = 1.0 / bx
+    Ginv[:, 0, 1] = -cx / (bx * cy_)
+    Ginv[:, 1, 1] = 1.0 / cy_
+    Lmap = np.einsum("kc,tcd->tkd", np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]), Ginv)
+    return _Faces(o, e1, e2, n, ok, np.einsum("tec,tec->te", P2, ne), np.einsum("tec,tec->te", P2, te), L,
+                  ne, te, Lmap)
 
 
 def _neighbourhoods(mesh: TriMesh, att, k: int) -> np.ndarray:
     """``(m, k)`` triangles nearest (by centroid) to each closest point, the closest one included."""
-    _, idx = _centroid_tree(mesh).query(att.points, k=k)
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(mesh.V[mesh.F].mean(axis=1))
+    _, idx = tree.query(att.points, k=k)
     idx = np.asarray(idx, dtype=np.int64).reshape(len(att), k)
     has = (idx == att.face[:, None]).any(axis=1)
     idx[~has, -1] = att.face[~has]
     return idx
 
 
-def _pair_geometry(mesh: TriMesh, P, s, faces):
-    """Per pair (i, j): plane distance h, 2-D triangle in sigma units about the foot, frame data."""
-    V, F = mesh.V, mesh.F
-    tri = V[F[faces]]  # (m, k, 3, 3)
-    a = tri[:, :, 0]
-    e1 = tri[:, :, 1] - a
-    l1 = np.linalg.norm(e1, axis=-1)
-    n = mesh.face_normals[faces]
-    ok = (l1 > 0) & (mesh.face_areas[faces] > 0)
-    e1 = e1 / np.where(ok, l1, 1.0)[..., None]
-    e2 = np.cross(n, e1)
-    rel = P[:, None, :] - a
-    h = np.einsum("mkc,mkc->mk", rel, n)
-    q = np.stack([np.einsum("mkc,mkc->mk", rel, e1), np.einsum("mkc,mkc->mk", rel, e2)], axis=-1)
-    ec = tri[:, :, 2] - a
-    c2 = np.stack([np.einsum("mkc,mkc->mk", ec, e1), np.einsum("mkc,mkc->mk", ec, e2)], axis=-1)
-    P2 = np.zeros(faces.shape + (3, 2))
-    P2[..., 1, 0] = l1
-    P2[..., 2, :] = c2
-    U = (P2 - q[..., None, :]) / s[:, None, None, None]
-    return h, U, q, P2, ok
+#: Points processed per block (bounds memory at about 3 kB * k per point).
+CHUNK = 16384
 
 
-def _soft_attach(mesh, P, s, k, model, areas, moments):
-    m = P.shape[0]
-    att = mesh.closest_points(P)
-    r0 = np.linalg.norm(P - att.points, axis=1)
-    faces = _neighbourhoods(mesh, att, k)
-    h, U, q, P2, ok = _pair_geometry(mesh, P, s, faces)
+def _chunk_attach(fr: _Faces, P, s, faces, areas_ratio, moments):
+    """Per pair of one block of points: log I_ij, kept mask, posterior (mean, covariance) in 2-D."""
+    m, k = faces.shape
+    rel = P[:, None, :] - fr.o[faces]  # (m, k, 3)
+    h = (rel * fr.n[faces]).sum(axis=-1)
+    q = np.stack([(rel * fr.e1[faces]).sum(axis=-1), (rel * fr.e2[faces]).sum(axis=-1)], -1)
+    ne, te = fr.ne[faces], fr.te[faces]  # (m, k, 3, 2)
+    inv = (1.0 / s)[:, None, None]
+    rho = (fr.c_rho[faces] - (q[:, :, None, :] * ne).sum(axis=-1)) * inv
+    tA = (fr.c_tau[faces] - (q[:, :, None, :] * te).sum(axis=-1)) * inv
+    tB = tA + fr.L[faces] * inv
+    ok = fr.ok[faces]
     logphi = -0.5 * (h / s[:, None]) ** 2 - np.log(s)[:, None] - _LOG_SQ2PI
-    if areas is not None:
-        ratio = areas[faces] / np.where(ok, mesh.face_areas[faces], 1.0)
-        logphi = logphi + np.log(np.where(ok, ratio, 1.0))
-    D = _distance_to_triangle_2d(U.reshape(-1, 3, 2)).reshape(faces.shape)
-    # M_ij <= Phi(-D_ij): the triangle lies beyond its supporting line (D = in-plane distance).
+    if areas_ratio is not None:
+        with np.errstate(divide="ignore"):
+            logphi = logphi + np.log(areas_ratio[faces])
+    # In-plane distance from the foot to the triangle (0 inside): M <= Phi(-D) (supporting line).
+    seg = np.sqrt(rho**2 + np.maximum(np.maximum(tA, -tB), 0.0) ** 2)  # distance to each edge segment
+    D = np.where((rho > 0).all(axis=2), 0.0, seg.min(axis=2))
     bound = np.where(ok, logphi + np.where(D > 0, log_ndtr(-D), 0.0), -np.inf)
-    # Exact value of the most promising triangle per point, then drop what cannot matter.
-    best = np.argmax(bound, axis=1)
+    # Exact value of the most promising triangle, then drop what cannot matter (< e^-40 of it).
     rows = np.arange(m)
-    Mb = gaussian_triangle_moments(U[rows, best], moments=False)
+    b = np.argmax(bound, axis=1)
+    Mb, _, _ = _edge_moments(rho[rows, b], tA[rows, b], tB[rows, b], ne[rows, b], te[rows, b], False)
     with np.errstate(divide="ignore"):
-        ref = logphi[rows, best] + np.log(Mb)
-    keep = ok & (bound >= np.maximum(ref, bound.max(axis=1) - 2 * PRUNE_LOG)[:, None] - PRUNE_LOG)
-    M = np.zeros(faces.shape)
-    m1 = np.zeros(faces.shape + (2,))
-    m2 = np.zeros(faces.shape + (2, 2))
+        ref = np.maximum(logphi[rows, b] + np.log(Mb), bound[rows, b] - 2 * PRUNE_LOG)
+    keep = ok & (bound >= (ref - PRUNE_LOG)[:, None])
+    M, m1, m2 = _edge_moments(rho[keep], tA[keep], tB[keep], ne[keep], te[keep], moments)
+    # Where the mass underflows (foot > ~37 sigma from the triangle, in its plane: points far
+    # beyond an open surface's edge), use the supporting half-plane value Phi(-D) and put the
+    # posterior at the triangle's closest point.
+    good = M > 0
+    logI = np.full((m, k), -np.inf)
+    logI[keep] = logphi[keep] + np.where(good, np.log(np.where(good, M, 1.0)), log_ndtr(-D[keep]))
+    Mfull = np.zeros((m, k))
+    Mfull[keep] = M
+    post = None
     if moments:
-        Mk, m1k, m2k = gaussian_triangle_moments(U[keep])
-        m1[keep], m2[keep] = m1k, m2k
-    else:
-        Mk = gaussian_triangle_moments(U[keep], moments=False)
-    M[keep] = Mk
-    with np.errstate(divide="ignore"):
-        logI = np.where(keep, logphi + np.log(M), -np.inf)
+        Mg = np.where(good, M, 1.0)
+        mean = m1 / Mg[:, None]
+        cov = m2 / Mg[:, None, None] - mean[:, :, None] * mean[:, None, :]
+        if not good.all():
+            bad = ~good
+            e = seg[keep][bad].argmin(axis=1)
+            r_ = np.arange(int(bad.sum()))
+            tau = np.clip(0.0, tA[keep][bad][r_, e], tB[keep][bad][r_, e])
+            mean[bad] = rho[keep][bad][r_, e][:, None] * ne[keep][bad][r_, e] + tau[:, None] * te[keep][bad][r_, e]
+            cov[bad] = 0.0
+        si = np.broadcast_to(s[:, None], (m, k))[keep]
+        y = q[keep] + si[:, None] * mean  # posterior mean, triangle frame, metres
+        Cy = (si**2)[:, None, None] * cov
+        post = (y, Cy)
+    return logI, keep, Mfull, post
+
+
+def _block_attach(fr, P, s, faces, r0, model, ratio, moments):
+    """E-step of one block of points: energies, responsibilities, outlier part, posteriors."""
     from scipy.special import logsumexp
 
+    m = P.shape[0]
+    logI, keep, Mass, post = _chunk_attach(fr, P, s, faces, ratio, moments)
     with np.errstate(divide="ignore"):
         logS = logsumexp(logI, axis=1)
     if model is None:
@@ -354,19 +437,34 @@ def _soft_attach(mesh, P, s, k, model, areas, moments):
         log_out = np.full(m, -np.inf)
     else:
         eps = model.epsilon
-        s2 = np.broadcast_to(model.sigma2, (m,))
+        s2 = np.broadcast_to(model.sigma2, r0.shape) if model.sigma2.ndim == 0 else model.sigma2
         with np.errstate(divide="ignore"):
             log_out = np.log(eps) - 0.5 * (r0 / s2) ** 2 - np.log(s2) - _LOG_SQ2PI
-            logp = np.logaddexp(np.log1p(-eps) + logS, log_out)
             logI = logI + np.log1p(-eps)
-    if not np.isfinite(logp).all():
-        bad = int((~np.isfinite(logp)).sum())
-        raise InputError(f"points: {bad} points have zero likelihood under the kernel (far beyond the "
-                         "surface's edge for a Gaussian kernel); use kernel='contaminated'")
-    a = np.exp(logI - logp[:, None])
-    a_out = np.exp(log_out - logp)
-    return dict(att=att, r0=r0, faces=faces, keep=keep, M=M, m1=m1, m2=m2, q=q, P2=P2, a=a, a_out=a_out,
-                energies=-logp, coverage=M.sum(axis=1))
+            logp = np.logaddexp(logS + np.log1p(-eps), log_out)
+    return dict(keep=keep, mass=Mass.sum(axis=1), a=np.exp(logI - logp[:, None]), a_out=np.exp(log_out - logp),
+                post=post, energies=-logp)
+
+
+def _blocks(mesh, P, k, areas):
+    """Closest points, neighbourhoods, face frames, area ratios and the point blocks."""
+    att = mesh.closest_points(P)
+    r0 = np.linalg.norm(P - att.points, axis=1)
+    faces = _neighbourhoods(mesh, att, k)
+    fr = _face_frames(mesh)
+    ratio = None
+    if areas is not None:
+        ratio = np.where(fr.ok, areas / np.where(fr.ok, mesh.face_areas, 1.0), 1.0)
+    return att, r0, faces, fr, ratio, [slice(lo, min(lo + CHUNK, P.shape[0])) for lo in range(0, P.shape[0], CHUNK)]
+
+
+def _model_block(model, sl):
+    """The kernel model restricted to a block of points (per-point sigmas sliced)."""
+    if model is None or (model.sigma1.ndim == 0 and model.sigma2.ndim == 0):
+        return model
+    s1 = model.sigma1 if model.sigma1.ndim == 0 else model.sigma1[sl]
+    s2 = model.sigma2 if model.sigma2.ndim == 0 else model.sigma2[sl]
+    return ContaminatedGaussian(s1, s2, model.epsilon, model.dim)
 
 
 def _check(mesh, points, sigma, k, kernel, areas, N=None):
@@ -394,7 +492,7 @@ def _check(mesh, points, sigma, k, kernel, areas, N=None):
     return P, s, model, k, areas, N
 
 
-def slippery_energy(mesh: TriMesh, points, sigma=None, *, k=8, kernel="gaussian", areas=None) -> float:
+def slippery_energy(mesh: TriMesh, points, sigma=None, *, k="auto", kernel="gaussian", areas=None) -> float:
     """Discretized eq. (37) summed over the points, at the surface ``mesh``.
 
     Parameters
@@ -405,21 +503,40 @@ def slippery_energy(mesh: TriMesh, points, sigma=None, *, k=8, kernel="gaussian"
     sigma : float or (m,) float64
         Kernel standard deviation (the sensor noise); ``None`` with a model kernel.
     k : int or 'auto'
-        Neighbourhood size (triangles per point).
+        Neighbourhood size (triangles per point; see :func:`auto_k`).
     kernel : {'gaussian', 'contaminated'} or ContaminatedGaussian
-        ``p_i``: Gaussian, or eq. (35) (``'contaminated'`` uses ``ContaminatedGaussian(sigma)``).
+        ``p_i``: Gaussian, or eq. (35) (``'contaminated'`` is ``ContaminatedGaussian(sigma)``).
     areas : (t,) float64, optional
         Fixed parameter-domain areas of the triangles (see the module notes).
 
     Returns
     -------
     float
-        ``sum_i -log( (1-eps) sum_j (a_j/A_j) I_ij + eps phi_1(r_i; sigma2) )``.
+        ``sum_i -log( (1-eps) sum_j (a_j/A_j) I_ij + eps phi_1(r_i; sigma2) )`` (``eps = 0`` for
+        the Gaussian kernel), ``r_i`` the closest-point distance.
     """
     P, s, model, k, areas, _ = _check(mesh, points, sigma, k, kernel, areas)
     if P.shape[0] == 0:
         return 0.0
-    return float(_soft_attach(mesh, P, s, k, model, areas, moments=False)["energies"].sum())
+    att, r0, faces, fr, ratio, blocks = _blocks(mesh, P, k, areas)
+    return float(sum(_block_attach(fr, P[b], s[b], faces[b], r0[b], _model_block(model, b), ratio, False)
+                     ["energies"].sum() for b in blocks))
+
+
+def _chol3(A, b):
+    """Batched ``A = L L^T`` (3x3 PSD) and ``L^-1 b``; rank-deficient pivots give zero rows."""
+    L = np.zeros_like(A)
+    y = np.zeros_like(b)
+    tiny = 1e-13 * np.maximum(np.trace(A, axis1=1, axis2=2), 1e-300)
+    for j in range(3):
+        piv = A[:, j, j] - (L[:, j, :j] ** 2).sum(axis=1)
+        good = piv > tiny
+        d = np.sqrt(np.where(good, piv, 1.0))
+        L[:, j, j] = np.where(good, d, 0.0)
+        for i in range(j + 1, 3):
+            L[:, i, j] = np.where(good, (A[:, i, j] - (L[:, i, :j] * L[:, j, :j]).sum(axis=1)) / d, 0.0)
+        y[:, j] = np.where(good, (b[:, j] - (L[:, j, :j] * y[:, :j]).sum(axis=1)) / d, 0.0)
+    return L, y
 
 
 def slippery_terms(
@@ -428,10 +545,9 @@ def slippery_terms(
     sigma=None,
     N=None,
     *,
-    k=8,
+    k="auto",
     kernel="gaussian",
     areas=None,
-    variance: bool = True,
     prune: float = 1e-12,
 ) -> tuple[Measurement, SlipperyStats]:
     """Slippery springs in the normal-offset parameterization ``X = X0 + diag(delta) N`` (one EM step).
@@ -447,23 +563,31 @@ def slippery_terms(
     N : (n, 3) float64, optional
         Offset directions (default: vertex normals).
     k : int or 'auto'
-        Triangles per point (4-16 is typical; see :func:`auto_k`).
+        Triangles per point (``'auto'``: :func:`auto_k`, 8 when sigma is well below the edge
+        length).
     kernel : {'gaussian', 'contaminated'} or ContaminatedGaussian
     areas : (t,) float64, optional
-        Fixed parameter-domain triangle areas (exact EM bound while the surface moves).
-    variance : bool
-        Include the within-triangle spread rows (exact majorizer; 9 instead of 3 rows per pair).
+        Fixed parameter-domain triangle areas.  The EM bound is exact for a fixed measure; with
+        the default (the current areas) the measure moves with the surface and the bound holds
+        only to first order in the area change.  A fit asserting monotone decrease should freeze
+        ``areas`` (e.g. with the prior weight, after its warm-up) and pass the same array to
+        :func:`slippery_energy`.
     prune : float
-        Pairs with responsibility below this carry no rows (the bound then holds up to
-        ``k * prune`` per point).
+        Pairs with responsibility below this carry no rows (reported as ``stats.dropped``).
 
     Returns
     -------
     Measurement
-        Rows, per kept pair ``(i, j)``: 3 springs from ``d_i`` to ``v(ybar_ij)`` and (``variance``)
-        6 zero-target rows of the spread, all with stiffness ``a_ij / sigma_i^2``; with a
-        contaminated kernel 3 more rows per point (closest-point spring, ``a_out / sigma2^2``).
+        The EM majorizer of the data energy as a quadratic in ``delta``.  Each kept pair
+        ``(i, j)`` contributes ``a_ij / (2 sigma_i^2) E_q |d_i - v(y)|^2`` (springs from ``d_i``
+        to the posterior mean ``v(ybar_ij)`` plus the within-triangle spread), a 3x3 quadratic
+        in the triangle's three offsets, stored as its Cholesky factor: 3 whitened rows
+        (``R^-1 = 1``) whose normal equations are exactly those of the springs.  With a
+        contaminated kernel, 3 more rows per point: the closest-point spring with stiffness
+        ``a_out / sigma2^2`` (physical residual ``d_i - v(x_i)``).
     SlipperyStats
+        ``stats.energy`` is the true energy; ``measurement.energy(delta) + stats.constant`` the
+        majorizer.
     """
     P, s, model, k, areas, N = _check(mesh, points, sigma, k, kernel, areas, N)
     prune = as_positive(prune, "prune", allow_zero=True)
@@ -471,72 +595,64 @@ def slippery_terms(
     if m == 0:
         z = np.zeros(0)
         return Measurement.empty(n), SlipperyStats(0.0, 0.0, z, np.zeros((0, k), np.int64), np.zeros((0, k)),
-                                                   z, z, z, k, 0)
-    st = _soft_attach(mesh, P, s, k, model, areas, moments=True)
-    a, keep, faces = st["a"], st["keep"], st["faces"]
-    use = keep & (a > prune)
-    ii, jj = np.nonzero(use)
-    f = faces[ii, jj]
-    cols = mesh.F[f]  # (p, 3)
-    Mm = st["M"][ii, jj]
-    mean2 = st["m1"][ii, jj] / Mm[:, None]
-    cov2 = st["m2"][ii, jj] / Mm[:, None, None] - mean2[:, :, None] * mean2[:, None, :]
-    si = s[ii]
-    # Posterior in the triangle's 2-D frame (metres), then barycentric coordinates.
-    y = st["q"][ii, jj] + si[:, None] * mean2
-    Cy = (si**2)[:, None, None] * cov2
-    P2 = st["P2"][ii, jj]
-    bx, cx, cy = P2[:, 1, 0], P2[:, 2, 0], P2[:, 2, 1]
-    Ginv = np.zeros((len(f), 2, 2))
-    Ginv[:, 0, 0] = 1.0 / bx
-    Ginv[:, 0, 1] = -cx / (bx * cy)
-    Ginv[:, 1, 1] = 1.0 / cy
-    Lmap = np.einsum("kc,pcd->pkd", np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]), Ginv)  # (p, 3, 2)
-    beta = np.einsum("pkd,pd->pk", Lmap, y)
-    beta[:, 0] += 1.0
-    # Spread factor: Cov_beta = L Cy L^T = (L S)(L S)^T with S S^T = Cy.
-    lam, Q = np.linalg.eigh(Cy)
-    S = Q * np.sqrt(np.clip(lam, 0.0, None))[:, None, :]
-    Efac = np.einsum("pkd,pde->pke", Lmap, S)  # (p, 3 vertices, 2)
-    w_pair = a[ii, jj] / si**2
-    Vc = mesh.V[cols]  # (p, 3, 3)
-    Nc = N[cols]
-    blocks_vals, blocks_res, blocks_w, blocks_cols = [], [], [], []
-    # 3 spring rows per pair: coordinate c of d_i - sum_k beta_k V_k.
-    blocks_vals.append(beta[:, None, :] * np.swapaxes(Nc, 1, 2))  # (p, 3 coords, 3 vertices)
-    blocks_res.append(P[ii] - np.einsum("pk,pkc->pc", beta, Vc))
-    blocks_w.append(np.repeat(w_pair[:, None], 3, axis=1))
-    blocks_cols.append(np.repeat(cols[:, None, :], 3, axis=1))
-    if variance:
-        for e in range(2):
-            ek = Efac[:, :, e]  # (p, 3)
-            blocks_vals.append(ek[:, None, :] * np.swapaxes(Nc, 1, 2))
-            blocks_res.append(-np.einsum("pk,pkc->pc", ek, Vc))
-            blocks_w.append(np.repeat(w_pair[:, None], 3, axis=1))
-            blocks_cols.append(np.repeat(cols[:, None, :], 3, axis=1))
-    vals = np.concatenate(blocks_vals, axis=1)  # (p, R, 3)
-    res = np.concatenate(blocks_res, axis=1)  # (p, R)
-    wts = np.concatenate(blocks_w, axis=1)
-    cc = np.concatenate(blocks_cols, axis=1)
-    if model is not None:
-        att = st["att"]
-        acols = mesh.F[att.face]
-        s2 = np.broadcast_to(model.sigma2, (m,))
-        ovals = att.bary[:, None, :] * np.swapaxes(N[acols], 1, 2)
-        ores = P - att.points
-        ow = np.repeat((st["a_out"] / s2**2)[:, None], 3, axis=1)
-        ocols = np.repeat(acols[:, None, :], 3, axis=1)
-        vals = np.concatenate([vals.reshape(-1, 3), ovals.reshape(-1, 3)])
-        res = np.concatenate([res.ravel(), ores.ravel()])
-        wts = np.concatenate([wts.ravel(), ow.ravel()])
-        cc = np.concatenate([cc.reshape(-1, 3), ocols.reshape(-1, 3)])
-    else:
-        vals, res, wts, cc = vals.reshape(-1, 3), res.ravel(), wts.ravel(), cc.reshape(-1, 3)
+                                                   z, z, z, k, 0, 0.0)
+    att, r0, faces, fr, ratio, blocks = _blocks(mesh, P, k, areas)
+    parts, stats_parts = [], []
+    dropped = 0.0
+    n_pairs = 0
+    for b in blocks:
+        mod = _model_block(model, b)
+        st = _block_attach(fr, P[b], s[b], faces[b], r0[b], mod, ratio, True)
+        rows, drop, npair = _block_rows(mesh, fr, N, P[b], s[b], faces[b], st, prune)
+        if mod is not None:  # outlier component: the closest-point spring, stiffness a_out / sigma2^2
+            acols = mesh.F[att.face[b]]
+            s2 = np.broadcast_to(mod.sigma2, (b.stop - b.start,))
+            rows.append(((att.bary[b][:, None, :] * np.swapaxes(N[acols], 1, 2)).reshape(-1, 3),
+                         np.repeat(acols[:, None, :], 3, axis=1).reshape(-1, 3),
+                         (P[b] - att.points[b]).ravel(), np.repeat(st["a_out"] / s2**2, 3)))
+        parts.extend(rows)
+        dropped += drop
+        n_pairs += npair
+        stats_parts.append((st["energies"], np.where(st["keep"], faces[b], -1), np.where(st["keep"], st["a"], 0.0),
+                            st["a_out"], st["mass"]))
+    H_vals, H_cols, res, wts = (np.concatenate([r[i] for r in parts]) for i in range(4))
     nrows = res.shape[0]
-    H = sp.csr_matrix((vals.ravel(), (np.repeat(np.arange(nrows), 3), cc.ravel())), shape=(nrows, n))
+    # Every row has exactly three entries (a triangle's distinct vertices): build CSR directly.
+    H = sp.csr_matrix((H_vals.ravel(), H_cols.ravel(), np.arange(0, 3 * nrows + 1, 3)), shape=(nrows, n))
+    H.sort_indices()
     meas = Measurement(H, wts, res)
-    E = float(st["energies"].sum())
-    out_faces = np.where(keep, faces, -1)
-    stats = SlipperyStats(E, E - meas.energy(), st["energies"], out_faces, np.where(keep, a, 0.0), st["a_out"],
-                          st["coverage"], st["r0"], k, int(len(f)))
+    energies, out_faces, resp, a_out, mass = (np.concatenate([t[i] for t in stats_parts]) for i in range(5))
+    E = float(energies.sum())
+    stats = SlipperyStats(E, E - meas.energy(), energies, out_faces, resp, a_out, mass, r0, k, n_pairs, dropped)
     return meas, stats
+
+
+def _block_rows(mesh, fr, N, P, s, faces, st, prune):
+    """M-step rows of one block: per kept pair the Cholesky factor of its EM quadratic."""
+    a, keep = st["a"], st["keep"]
+    y, Cy = st["post"]
+    ak = a[keep]
+    use = ak > prune
+    dropped = float(ak[~use].sum())
+    ii, jj = np.nonzero(keep)
+    ii, jj = ii[use], jj[use]
+    f = faces[ii, jj]
+    y, Cy = y[use], Cy[use]
+    Lm = fr.Lmap[f]  # (p, 3, 2)
+    beta = np.matmul(Lm, y[:, :, None])[:, :, 0]
+    beta[:, 0] += 1.0
+    S = beta[:, :, None] * beta[:, None, :] + np.matmul(np.matmul(Lm, Cy), np.swapaxes(Lm, 1, 2))  # E_q[beta beta^T]
+    cols = mesh.F[f]
+    Vc, Nc = mesh.V[cols], N[cols]  # (p, 3, 3)
+    w = a[ii, jj] / s[ii] ** 2
+    # E-step quadratic of pair (i, j) in the offsets of its triangle:
+    #   w/2 E|d - sum_k beta_k (V_k + delta_k N_k)|^2 = const - b . delta + 1/2 delta^T A delta.
+    A = w[:, None, None] * S * np.matmul(Nc, np.swapaxes(Nc, 1, 2))
+    Ebr = beta[:, :, None] * P[ii][:, None, :] - np.matmul(S, Vc)  # E[beta_k rho]
+    bvec = w[:, None] * (Nc * Ebr).sum(axis=-1)
+    L, yw = _chol3(A, bvec)
+    # Rows r = 0..2 of the pair: H[r, cols_k] = L[k, r]; residual yw[r]; R^-1 = 1.
+    p = len(f)
+    rows = [(np.swapaxes(L, 1, 2).reshape(-1, 3), np.repeat(cols[:, None, :], 3, axis=1).reshape(-1, 3),
+             yw.ravel(), np.ones(3 * p))]
+    return rows, dropped, p

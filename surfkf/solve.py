@@ -10,13 +10,17 @@ the hierarchy's interpolation operators and recomputes only the Galerkin coarse 
 the smoothers and the coarse factorization, which is several times cheaper than a rebuild and
 converges nearly as fast as a fresh hierarchy.
 
-Choice of multigrid (measured, see ``scripts/bench_solver.py`` and ``docs/solver.md``):
+Choice of multigrid (measured, see ``scripts/bench_solver.py`` and ``docs/solver.md``), always as
+a CG preconditioner with one symmetric Gauss-Seidel sweep before and after each coarse correction:
 
-* membrane (order 1) systems: classical Ruge-Stuben AMG as a CG preconditioner;
+* membrane (order 1) systems: smoothed aggregation with the constants as near-null space.  It
+  takes 6-10 CG iterations where classical Ruge-Stuben AMG (``method='rs'``) takes 5-8, but its
+  operator complexity is 1.1 instead of 2.0, so a per-scan update + solve is 1.6-2x faster and
+  the hierarchy half as large;
 * thin-plate (order 2) systems: smoothed aggregation with the near-null space ``B = {1, x, y}``
-  (meshes ``{1, x, y, z}``) and energy-minimizing prolongation smoothing, as a CG preconditioner;
-  pyamg's default smoothed aggregation (``B = 1``, Jacobi prolongation smoothing) needs several
-  times more iterations or stalls on strongly smoothed thin plates.
+  (meshes ``{1, x, y, z}``) and energy-minimizing prolongation smoothing; pyamg's default
+  smoothed aggregation (``B = 1``, Jacobi prolongation smoothing) needs several times more
+  iterations or stalls on strongly smoothed thin plates, and classical AMG stalls too.
 
 Small systems (and the tests' references) use a sparse direct solve.
 """
@@ -40,8 +44,18 @@ __all__ = [
     "spd_solve",
 ]
 
+#: Coarsest-level solver.  Sparse LU, not pyamg's default dense pseudo-inverse: aggregation can
+#: stop with a few thousand coarse unknowns (strongly data-dominated systems), where an SVD per
+#: refactorization costs seconds (measured: 11 s per frame at 1912 coarse unknowns).
+COARSE_SOLVER = "splu"
+
 #: Systems with at most this many unknowns are solved directly by ``method="auto"``.
 DIRECT_THRESHOLD = 4000
+
+#: Smoothed aggregation coarsens until at most this many aggregates remain (each carries one
+#: unknown per near-null vector): with 500 a 10k-vertex thin plate kept 1912 coarse unknowns whose
+#: sparse LU dominated every V-cycle (2.3x slower per scan than with 100, and 2.6x the memory).
+SA_MAX_COARSE = 100
 
 
 @dataclass
@@ -115,6 +129,13 @@ class DirectSolver:
         return x, SolveInfo(0, [res], True, "direct", res)
 
 
+def _sorted_csr(M) -> sp.csr_matrix:
+    if not (isinstance(M, sp.csr_matrix) and M.has_sorted_indices):  # keep identity when possible
+        M = sp.csr_matrix(M)
+        M.sort_indices()
+    return M
+
+
 def _relres(A, x, b) -> float:
     bn = np.linalg.norm(b, axis=0)
     rn = np.linalg.norm(b - A @ x, axis=0)
@@ -131,10 +152,11 @@ class MapSolver:
     A : (n, n) sparse SPD matrix
         System matrix, e.g. ``K + H^T R^-1 H`` (eq. 12).
     method : {'auto', 'rs', 'sa', 'direct'}
-        ``'rs'``: classical AMG (best for membrane, order 1).  ``'sa'``: smoothed aggregation
-        with near-null space and energy prolongation smoothing (needed for thin plate, order 2).
-        ``'auto'``: ``'direct'`` for ``n <= DIRECT_THRESHOLD``, else ``'rs'`` for ``order == 1``
-        and ``'sa'`` otherwise.
+        ``'rs'``: classical (Ruge-Stuben) AMG.  ``'sa'``: smoothed aggregation with near-null
+        space and energy prolongation smoothing (needed for thin plate, order 2).
+        ``'auto'``: ``'direct'`` for ``n <= DIRECT_THRESHOLD``, else ``'sa'``; for ``order == 1``
+        with the constants as near-null space (``coordinates`` unused, unless
+        ``near_null_space`` is given), for higher orders with ``B = [1, coordinates]``.
     order : int
         Highest derivative order in the prior (1 membrane, 2 thin plate); used by ``'auto'``.
     coordinates : (n, p) float64, optional
@@ -173,7 +195,11 @@ class MapSolver:
         if method not in ("auto", "rs", "sa", "direct"):
             raise InputError(f"method: expected 'auto', 'rs', 'sa' or 'direct', got {method!r}")
         if method == "auto":
-            method = "direct" if n <= DIRECT_THRESHOLD else ("rs" if order <= 1 else "sa")
+            method = "direct" if n <= DIRECT_THRESHOLD else "sa"
+            if order <= 1:
+                # A membrane penalizes x and y: only the constants are near-null, and every extra
+                # candidate would add a coarse unknown per aggregate (measured 4x slower per scan).
+                coordinates = None
         self.method = method
         self.rtol = float(rtol)
         self.maxiter = int(maxiter)
@@ -214,15 +240,40 @@ class MapSolver:
             self.ml = None
             return
         if self.method == "rs":
-            self.ml = pyamg.ruge_stuben_solver(self.A, max_coarse=500, keep=False)
+            self.ml = pyamg.ruge_stuben_solver(self.A, max_coarse=500, keep=False, coarse_solver=COARSE_SOLVER)
         else:
             self.ml = pyamg.smoothed_aggregation_solver(
                 self.A,
                 B=self._B,
                 smooth="energy",
                 strength=("symmetric", {"theta": 0.0}),
-                max_coarse=500,
+                max_coarse=SA_MAX_COARSE,
+                coarse_solver=COARSE_SOLVER,
             )
+        self._finish_hierarchy()
+
+    def _finish_hierarchy(self):
+        """All operators in CSR, point Gauss-Seidel smoothers: the same cycle fresh and after update.
+
+        pyamg keeps smoothed-aggregation coarse levels (and P, R) as BSR matrices with one block
+        column per near-null vector, smoothed by block Gauss-Seidel.  In CSR with point
+        Gauss-Seidel the V-cycle needs the same number of CG iterations and costs about a third
+        less (measured: ``scripts/bench_solver.py``, ``docs/solver.md``).
+        """
+        from pyamg.multilevel import coarse_grid_solver
+        from pyamg.relaxation.smoothing import change_smoothers
+
+        for lvl in self.ml.levels:
+            lvl.A = _sorted_csr(lvl.A)
+            if hasattr(lvl, "P"):
+                lvl.P = _sorted_csr(lvl.P)
+                lvl.R = _sorted_csr(lvl.R if hasattr(lvl, "R") else lvl.P.T)
+            for attr in ("Acsr", "Acsc", "Absr"):  # cached formats of older matrices would be stale
+                if hasattr(lvl, attr):
+                    delattr(lvl, attr)
+        sm = ("gauss_seidel", {"sweep": "symmetric"})
+        change_smoothers(self.ml, sm, sm)
+        self.ml.coarse_solver = coarse_grid_solver(COARSE_SOLVER)
 
     def update(self, A) -> None:
         """Replace the matrix, reusing the hierarchy's interpolation.
@@ -236,24 +287,11 @@ class MapSolver:
         if self.method == "direct":
             self._direct = DirectSolver(A)
             return
-        from pyamg.multilevel import coarse_grid_solver
-        from pyamg.relaxation.smoothing import change_smoothers
-
         levels = self.ml.levels
         levels[0].A = A
         for i in range(len(levels) - 1):
-            P = levels[i].P
-            R = levels[i].R if hasattr(levels[i], "R") else P.T
-            Ac = (R @ levels[i].A @ P).tocsr()
-            Ac.sort_indices()
-            levels[i + 1].A = Ac
-        for lvl in levels:  # cached formats of the old matrices would be stale
-            for attr in ("Acsr", "Acsc", "Absr"):
-                if hasattr(lvl, attr):
-                    delattr(lvl, attr)
-        sm = ("gauss_seidel", {"sweep": "symmetric"})
-        change_smoothers(self.ml, sm, sm)
-        self.ml.coarse_solver = coarse_grid_solver("pinv")
+            levels[i + 1].A = levels[i].R @ levels[i].A @ levels[i].P
+        self._finish_hierarchy()
 
     def solve(self, b, x0=None, rtol=None):
         """Solve ``A x = b`` with preconditioned CG (or directly).

@@ -79,14 +79,29 @@ def _target_vertices(n_points: int, resolution) -> int:
     return -1 if r < 1.0 else int(r)  # r < 1 means a spacing in metres; handled by the caller
 
 
+def _robust_extent(P: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and radius of the bulk of the points, ignoring gross outliers.
+
+    Centre: midpoint of the 1st-99th percentile box; radius: the farthest point among those
+    within ``median + 5 MAD`` of the centre (gross outliers along sensor rays lie far outside).
+    """
+    lo, hi = np.percentile(P, [1, 99], axis=0)
+    c = 0.5 * (lo + hi)
+    d = np.linalg.norm(P - c, axis=1)
+    med = np.median(d)
+    mad = np.median(np.abs(d - med))
+    keep = d <= med + 5.0 * 1.4826 * mad + 1e-12
+    return c, float(d[keep].max()) if keep.any() else float(d.max())
+
+
 def sphere_template(points, resolution=None) -> TriMesh:
-    """An icosphere enclosing the data (centre: bounding-box centre; radius: 1.05 x the farthest point).
+    """An icosphere enclosing the bulk of the data (see :func:`_robust_extent`), radius x 1.05.
 
     ``resolution``: target vertex count (>= 1) or target edge length in metres (< 1).
     """
     P = as_points(points, allow_empty=False)
-    c = 0.5 * (P.min(axis=0) + P.max(axis=0))
-    radius = 1.05 * float(np.linalg.norm(P - c, axis=1).max())
+    c, r = _robust_extent(P)
+    radius = 1.05 * r
     if radius <= 0:
         raise InputError("points: all points coincide; cannot size a template")
     target = _target_vertices(P.shape[0], resolution)

@@ -63,7 +63,7 @@ DENSE_MAX = 3000
 #: Without ``selinv``, ``'exact'`` falls back to exact sparse column solves up to this size.
 COLUMNS_EXACT_MAX = 20000
 #: ``'auto'`` uses ``'exact'`` (selected inversion) up to this size when ``selinv`` is installed.
-AUTO_EXACT_MAX = 400_000
+AUTO_EXACT_MAX = 500_000
 
 
 class MissingDependencyError(SurfkfError, ImportError):
@@ -121,12 +121,30 @@ def selinv_available() -> bool:
 # ----------------------------------------------------------------------------- exact
 
 
-def _exact_dense(A: sp.csr_matrix) -> np.ndarray:
+def _single_thread():
+    """Limit BLAS to one thread while factoring many small patch matrices: on a busy machine
+    multithreaded LAPACK on 100x100 blocks is up to 50x slower.  No-op without threadpoolctl."""
     try:
-        c = sla.cholesky(A.toarray(), lower=True)
-    except np.linalg.LinAlgError:
-        raise InputError("A: not positive definite (dense Cholesky failed)") from None
-    Li = sla.solve_triangular(c, np.eye(A.shape[0]), lower=True)
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(1)
+
+
+
+
+def _exact_dense(A: sp.csr_matrix) -> np.ndarray:
+    with _single_thread():
+        try:
+            c = sla.cholesky(A.toarray(), lower=True)
+        except np.linalg.LinAlgError:
+            raise InputError("A: not positive definite (dense Cholesky failed)") from None
+        piv = np.diag(c) ** 2
+        if piv.min() <= 1e-12 * piv.max():  # rounding let a singular matrix through
+            raise InputError(f"A: numerically singular, not positive definite (pivot ratio {piv.min() / piv.max():.2g})")
+        Li = sla.lapack.dtrtri(c, lower=1)[0]
     return np.einsum("ij,ij->j", Li, Li)  # diag(L^-T L^-1)
 
 
@@ -188,60 +206,68 @@ def _voronoi_patches(G: sp.csr_matrix, k: int, rng: np.random.Generator) -> np.n
 
 
 def _choose_patches(G, target: int, rng, max_k: int = 64):
-    """Smallest hop distance k whose Voronoi cells have mean size >= target (first partition)."""
-    k = 1
-    while True:
-        k += 1
-        labels = _voronoi_patches(G, k, rng)
-        mean = G.shape[0] / (labels.max() + 1)
-        if mean >= target or k >= max_k or mean >= G.shape[0] / 2:
-            return k, labels
+    """Hop distance k whose Voronoi cells have mean size ~ target (cells grow ~ k^2 on surfaces)."""
+    n = G.shape[0]
+    k, labels = 4, _voronoi_patches(G, 4, rng)
+    for _ in range(3):
+        mean = n / (labels.max() + 1)
+        if abs(mean / target - 1) < 0.3 or mean >= n / 2 or k >= max_k:
+            break
+        k_new = int(np.clip(round(k * np.sqrt(target / mean)), 2, max_k))
+        if k_new == k:
+            break
+        k, labels = k_new, _voronoi_patches(G, k_new, rng)
+    return k, labels
 
 
 def _patch_pieces(A: sp.csr_matrix, X: np.ndarray, AX: np.ndarray, labels: np.ndarray, budget: int = 4_000_000):
     """For one partition: exact conditional variance ``[A_pp^-1]_ii`` and the Monte-Carlo
     moments of ``E[x_i | x_rest] = x_i - (A_pp^-1 (A x)_p)_i`` for every vertex ``i``.
 
-    Patches are processed in batches of similar size, padded with identity rows to a common
-    size and factored with batched dense Cholesky."""
+    Patches are renumbered by size, processed in batches of similar size (contiguous slices),
+    padded with identity rows to a common size and factored with batched dense Cholesky."""
     n, ns = X.shape
     counts = np.bincount(labels)
-    order = np.argsort(labels, kind="stable")
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    by_size = np.argsort(counts, kind="stable")
+    rank = np.empty_like(by_size)
+    rank[by_size] = np.arange(by_size.size)
+    lab = rank[labels]  # patch ids in order of increasing size
+    size = counts[by_size]
+    node_order = np.argsort(lab, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(size)])
     pos = np.empty(n, dtype=np.int64)
-    pos[order] = np.arange(n) - np.repeat(starts, counts)
+    pos[node_order] = np.arange(n) - np.repeat(starts[:-1], size)
     C = A.tocoo()
-    inside = labels[C.row] == labels[C.col]
+    inside = lab[C.row] == lab[C.col]
     er, ec, ev = C.row[inside], C.col[inside], C.data[inside]
+    eo = np.argsort(lab[er], kind="stable")
+    er, ec, ev = er[eo], ec[eo], ev[eo]
+    elab = lab[er]
     cv = np.empty(n)
     mc = np.empty(n)
     se = np.empty(n)
-    by_size = np.argsort(counts, kind="stable")
-    batch_of = np.full(counts.size, -1, dtype=np.int64)
     s = 0
-    while s < by_size.size:
-        # grow a batch of patches of similar size (pad at most ~25 %) within the memory budget
-        m0 = counts[by_size[s]]
+    n_patches = size.size
+    while s < n_patches:
+        # a batch of patches of similar size (padding <= ~25 %) within the memory budget
         e = s + 1
-        while e < by_size.size and counts[by_size[e]] <= 1.25 * m0 + 1 and (e - s + 1) * counts[by_size[e]] ** 2 <= budget:
+        while e < n_patches and size[e] <= 1.25 * size[s] + 1 and (e - s + 1) * int(size[e]) ** 2 <= budget:
             e += 1
-        pids = by_size[s:e]
-        m = int(counts[pids].max())
-        nb = pids.size
-        batch_of[:] = -1
-        batch_of[pids] = np.arange(nb)
-        sel = batch_of[labels[er]] >= 0
-        b_e = batch_of[labels[er[sel]]]
+        m, nb = int(size[e - 1]), e - s
+        nodes = node_order[starts[s] : starts[e]]
+        bn, pn = lab[nodes] - s, pos[nodes]
+        e0, e1 = np.searchsorted(elab, [s, e])
+        r, c = er[e0:e1], ec[e0:e1]
         Ab = np.zeros((nb, m, m))
         Ab[:, np.arange(m), np.arange(m)] = 1.0  # identity padding
-        Ab[b_e, pos[er[sel]], pos[ec[sel]]] = ev[sel]
+        Ab[lab[r] - s, pos[r], pos[c]] = ev[e0:e1]
         try:
             L = np.linalg.cholesky(Ab)
         except np.linalg.LinAlgError:
             raise InputError("A: not positive definite (a principal submatrix failed Cholesky)") from None
-        Li = np.linalg.inv(L)
-        nodes = np.flatnonzero(batch_of[labels] >= 0)
-        bn, pn = batch_of[labels[nodes]], pos[nodes]
+        Li = np.empty_like(L)
+        for b in range(nb):  # numpy's batched inv is LU-based and several times slower
+            Li[b] = sla.lapack.dtrtri(L[b], lower=1)[0]
         cvb = np.einsum("bij,bij->bj", Li, Li)  # diag(A_pp^-1) = column norms of L^-1
         R = np.zeros((nb, m, ns))
         R[bn, pn] = AX[nodes]
@@ -255,24 +281,29 @@ def _patch_pieces(A: sp.csr_matrix, X: np.ndarray, AX: np.ndarray, labels: np.nd
 
 
 def _samples_rbmc(A, W, solver, n_samples, rng, rtol, patch_size, n_partitions):
-    X, info = solver.solve(np.asarray(W.T @ rng.standard_normal((W.shape[0], n_samples))), rtol=rtol)
+    t0 = time.perf_counter()
+    Z = rng.standard_normal((W.shape[0], n_samples))
+    with _single_thread():  # vector BLAS inside CG gains nothing from threads on a busy machine
+        X, info = solver.solve(np.asarray(W.T @ Z), rtol=rtol)  # x_s ~ N(0, A^-1): perturbation-optimization
     X = X.reshape(A.shape[0], n_samples)
     AX = np.asarray(A @ X)
+    t1 = time.perf_counter()
     G = _pattern_graph(A)
     k, labels = _choose_patches(G, patch_size, rng)
     best = None
     sizes = []
-    for p in range(n_partitions):
-        if p:
-            labels = _voronoi_patches(G, k, rng)
-        sizes.append(np.bincount(labels))
-        pieces = _patch_pieces(A, X, AX, labels)
-        if best is None:
-            best = [a.copy() for a in pieces]
-        else:
-            better = pieces[0] > best[0]
-            for b, a in zip(best, pieces):
-                b[better] = a[better]
+    with _single_thread():
+        for p in range(n_partitions):
+            if p:
+                labels = _voronoi_patches(G, k, rng)
+            sizes.append(np.bincount(labels))
+            pieces = _patch_pieces(A, X, AX, labels)
+            if best is None:
+                best = [a.copy() for a in pieces]
+            else:
+                better = pieces[0] > best[0]  # keep the partition where the exact part is largest
+                for b, a in zip(best, pieces):
+                    b[better] = a[better]
     cv, mc, se = best
     details = dict(
         n_samples=n_samples,
@@ -283,6 +314,8 @@ def _samples_rbmc(A, W, solver, n_samples, rng, rtol, patch_size, n_partitions):
         conditional_fraction=float(np.mean(cv / (cv + mc))),
         solve_iterations=int(getattr(info, "iterations", 0)),
         solve_residual=float(getattr(info, "final_residual", 0.0)),
+        seconds_solves=t1 - t0,
+        seconds_patches=time.perf_counter() - t1,
     )
     return cv + mc, se, details
 

@@ -60,7 +60,8 @@ def test_fit_sphere_data_accurate_and_energy_monotone():
     assert abs(r.mean() - 0.1) < 1e-4
     assert r.std() < 2.5e-4
     E = np.asarray(res.energy)
-    assert np.all(np.diff(E[WARMUP:]) <= 1e-9 * np.abs(E[WARMUP:-1]))
+    k = res.settings["frozen_at"]
+    assert np.all(np.diff(E[k:]) <= 1e-9 * np.abs(E[k:-1]))
     assert res.converged
     assert res.mesh.n_vertices == 2562 and res.mesh.is_closed
 

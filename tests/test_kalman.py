@@ -446,6 +446,46 @@ def test_posterior_mean_previews_update_without_changing_the_filter(information)
     assert np.abs(kf.information_matrix().toarray() - S).max() > 0
 
 
+@pytest.mark.parametrize("information", ["diagonal", "sparse", "dense"])
+def test_snapshot_restore_round_trips_through_npz(information, tmp_path):
+    rng = np.random.default_rng(22)
+    n = 14
+    K = snake_stiffness(n, membrane=1.0, thin_plate=0.01)
+    dyn = LagrangianDynamics(K * 0.5, damping=1.0, rest=np.zeros((n, 2)), process_noise=0.01)
+
+    def make():
+        return InformationKalmanFilter(K * 0.5, dyn, np.ones((n, 2)), 0.3, information=information)
+
+    scans = _scans(rng, n, 4, 2)
+    kf = make()
+    for scan in scans[:2]:
+        kf.step(1.0, *scan)
+    np.savez(tmp_path / "kf.npz", **kf.snapshot())
+    snap = kf.snapshot()
+    kf.step(1.0, *scans[2])
+    kf.restore(snap)  # undo
+    resumed = make()
+    with np.load(tmp_path / "kf.npz") as z:
+        resumed.restore(dict(z))
+    for f in (kf, resumed):
+        for scan in scans[2:]:
+            f.step(1.0, *scan)
+    reference = make()
+    for scan in scans:
+        reference.step(1.0, *scan)
+    for f in (kf, resumed):
+        np.testing.assert_array_equal(f.mean, reference.mean)
+        np.testing.assert_array_equal(f.information_matrix().toarray(), reference.information_matrix().toarray())
+    other = "dense" if information != "dense" else "diagonal"
+    with pytest.raises(InputError, match="information"):
+        InformationKalmanFilter(K, dyn, np.ones((n, 2)), 0.3, information=other).restore(snap)
+    wrong_columns = InformationKalmanFilter(K, None, np.ones((n, 3)), 0.3, information=information)
+    with pytest.raises(InputError, match="state has shape"):
+        wrong_columns.restore(snap)
+    with pytest.raises(InputError, match="snapshot"):
+        make().restore({"information": np.array(information)})
+
+
 def test_invalid_inputs_raise():
     n = 6
     K = snake_stiffness(n)

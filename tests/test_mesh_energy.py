@@ -111,17 +111,18 @@ def five_point_stiffness(a, b, hx, hy):
     """5-point membrane stiffness on an (a x b) grid, natural boundaries: each edge carries the
     flux weight (dual edge length / edge length), halved on edges that lie on the boundary."""
     idx = np.arange(a * b).reshape(a, b)
-    rows, cols, vals = [], [], []
-    for (i, j, w) in [
-        (idx[:, :-1], idx[:, 1:], np.where((np.arange(a) == 0) | (np.arange(a) == a - 1), 0.5, 1.0)[:, None] * hy / hx),
-        (idx[:-1, :], idx[1:, :], np.where((np.arange(b) == 0) | (np.arange(b) == b - 1), 0.5, 1.0)[None, :] * hx / hy),
-    ]:
-        i, j = i.ravel(), j.ravel()
-        w = np.broadcast_to(w, idx[:, :-1].shape if i.size == a * (b - 1) else idx[:-1, :].shape).ravel()
-        rows += [i, j, i, j]
-        cols += [j, i, i, j]
-        vals += [-w, -w, w, w]
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(a * b, a * b))
+    on_row_boundary = np.isin(np.arange(a), [0, a - 1])[:, None]  # horizontal edges in rows 0, a-1
+    on_col_boundary = np.isin(np.arange(b), [0, b - 1])[None, :]  # vertical edges in columns 0, b-1
+    w_horizontal = np.where(on_row_boundary, 0.5, 1.0) * hy / hx * np.ones((a, b - 1))
+    w_vertical = np.where(on_col_boundary, 0.5, 1.0) * hx / hy * np.ones((a - 1, b))
+    K = sp.lil_matrix((a * b, a * b))
+    for i, j, w in [(idx[:, :-1], idx[:, 1:], w_horizontal), (idx[:-1, :], idx[1:, :], w_vertical)]:
+        for p, q, wpq in zip(i.ravel(), j.ravel(), w.ravel()):
+            K[p, q] -= wpq
+            K[q, p] -= wpq
+            K[p, p] += wpq
+            K[q, q] += wpq
+    return sp.csr_matrix(K)
 
 
 def slope(h, err):
@@ -419,7 +420,7 @@ def test_hessian_kind_kills_exactly_affine_functions_on_flat_square(mesh):
     assert np.abs(K @ affine).max() <= 1e-13 * abs(K).max()
     dim, ev = null_dim(K)
     assert dim == 3
-    assert ev[3] > 1e-8 * ev[-1]  # a clear gap, not a near-null fourth mode
+    assert ev[3] > 1e-5 * ev[-1]  # a clear gap (measured >= 4e-4), not a near-null fourth mode
     # The same in 3-D: a rigidly rotated and shifted copy of the flat mesh.
     R = np.linalg.qr(np.random.default_rng(5).standard_normal((3, 3)))[0]
     Vr = V @ R.T + [0.3, -2.0, 1.0]
@@ -435,12 +436,12 @@ def test_bilaplacian_is_wrong_on_boundary_meshes():
     B = thin_plate_energy(V, F, kind="bilaplacian")
     assert V[:, 0] @ B @ V[:, 0] > 1e-3
     h, e = [], []
-    for N in (8, 16, 32):
+    for N in (16, 32, 64):
         Vs, Fs = unit_square(N)
         u = np.sin(PI * Vs[:, 0]) * np.sin(PI * Vs[:, 1])
         h.append(1 / N)
-        e.append(u @ thin_plate_energy(Vs, Fs, kind="bilaplacian") @ u)
-    assert -1.15 < slope(h, e) < -0.85
+        e.append(u @ thin_plate_energy(Vs, Fs, kind="bilaplacian") @ u)  # 720, 1357, 2622 vs pi^4
+    assert -1.1 < slope(h, e) < -0.85
 
 
 def test_hessian_kind_without_enough_points_is_zero_not_nan():
@@ -503,12 +504,35 @@ def test_flat_square_energies_converge_at_measured_rates(amplitude):
         h.append(1 / N)
         mem_sin.append(abs(us @ K @ us - PI**2 / 2))
         hes_sin.append(abs(us @ T @ us - PI**4))
-        hes_quad.append(abs(uq @ T @ uq - 6.0))
+        # Relative to the rounding scale |u|^T |K| |u| (about 1e8 at N = 64).
+        hes_quad.append(abs(uq @ T @ uq - 6.0) / (abs(uq) @ abs(T) @ abs(uq)))
     assert slope(h, mem_sin) > 1.9  # measured 2.00 (regular and jittered)
-    assert slope(h, hes_sin) > 1.9  # measured 2.07 / 2.12
+    assert slope(h, hes_sin) > 1.9  # measured 2.08 / 2.10
     assert hes_sin[-1] < 2e-3 * PI**4
     # The fitted Hessian reproduces quadratics: exact up to rounding, boundary included.
-    assert max(hes_quad) < 1e-8 * 6
+    assert max(hes_quad) < 1e-14
+
+
+def test_hessian_energy_converges_on_random_delaunay_meshes():
+    # Random point sets: skinny and obtuse faces, valences 3 to 10 -- the patch growth matters here.
+    h, err = [], []
+    for n_points in (250, 1000, 4000, 16000):
+        V, F = delaunay_square(n_points, seed=0)
+        u = np.sin(PI * V[:, 0]) * np.sin(PI * V[:, 1])
+        h.append(n_points**-0.5)
+        err.append(abs(u @ thin_plate_energy(V, F) @ u - PI**4))
+    assert all(e1 < e0 for e0, e1 in zip(err, err[1:]))  # measured 12.1, 5.0, 2.05, 0.15
+    assert slope(h, err) > 1.0 and err[-1] < 0.01 * PI**4
+
+
+def test_energies_ignore_face_orientation():
+    V, F = bumpy_patch(7, seed=13)
+    flip = np.random.default_rng(14).random(len(F)) < 0.4
+    Fm = np.where(flip[:, None], F[:, ::-1], F)
+    for name, K in all_operators(V, F).items():
+        np.testing.assert_allclose(all_operators(V, Fm)[name].toarray(), K.toarray(), rtol=1e-12,
+                                   atol=1e-12 * abs(K).max(), err_msg=name)
+    np.testing.assert_allclose(mass_matrix(V, Fm).diagonal(), mass_matrix(V, F).diagonal(), rtol=1e-13)
 
 
 def test_membrane_energy_of_a_quadratic_is_second_order():
@@ -532,9 +556,9 @@ def test_unit_sphere_energies_of_a_degree_one_harmonic_converge():
         mem.append(abs(u @ membrane_energy(V, F) @ u - 8 * PI / 3))
         bil.append(abs(u @ thin_plate_energy(V, F) @ u - 16 * PI / 3))
         hes.append(abs(u @ thin_plate_energy(V, F, kind="hessian") @ u - 8 * PI / 3))
-    assert slope(h, mem) > 1.9  # measured 2.02
-    assert slope(h, bil) > 1.9  # measured 2.02
-    assert slope(h, hes) > 1.9  # measured 2.02
+    assert slope(h, mem) > 1.9  # measured 2.04
+    assert slope(h, bil) > 1.9  # measured 2.04
+    assert slope(h, hes) > 1.9  # measured 2.08
     assert mem[-1] < 2e-3 * 8 * PI / 3 and bil[-1] < 2e-3 * 16 * PI / 3
 
 
@@ -624,6 +648,19 @@ def test_thin_plate_zero_weight_band_decouples_the_sides():
     north, south = np.flatnonzero(Vs[:, 2] > 0.2), np.flatnonzero(Vs[:, 2] < -0.2)
     assert Ks[north][:, south].nnz == 0
     assert np.abs(Ks @ (Vs[:, 2] > 0)).max() <= 1e-12 * abs(Ks).max()
+
+
+def test_thin_plate_zero_vertex_weight_column_decouples_the_sides():
+    V, F = unit_square(8)
+    column = np.isclose(V[:, 0], 3 / 8)
+    w = np.where(column, 0.0, 1.0)
+    left, right = np.flatnonzero(V[:, 0] < 3 / 8 - 1e-9), np.flatnonzero(V[:, 0] > 3 / 8 + 1e-9)
+    for kind in ("hessian", "bilaplacian"):
+        K = thin_plate_energy(V, F, w, kind=kind)
+        assert K[left][:, right].nnz == 0, kind
+    # With the 'hessian' kind the zero-weight vertices drop out entirely (their faces are removed).
+    K = thin_plate_energy(V, F, w, kind="hessian")
+    assert abs(K[np.flatnonzero(column)]).max() == 0
 
 
 def test_weight_forms_are_consistent():

@@ -1,0 +1,208 @@
+"""The command line: outputs, bad input (exit code, one message, no traceback, outputs intact),
+resume after SIGKILL, and the rest/sticky memory behaviours with default settings."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from surfkf.io import read_mesh, read_mesh_data
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "meshes" / "example" / "manifest.json"
+
+
+def run(*args, timeout=300, check=None):
+    p = subprocess.run([sys.executable, "-m", "surfkf", *map(str, args)], capture_output=True, text=True,
+                       timeout=timeout, cwd=ROOT)
+    if check is not None:
+        assert p.returncode == check, p.stderr
+    return p
+
+
+def assert_clean_failure(p, *needles):
+    assert p.returncode == 2, (p.returncode, p.stderr)
+    assert "Traceback" not in p.stderr and "Traceback" not in p.stdout
+    err = p.stderr.strip().splitlines()
+    assert err and err[-1].startswith("surfkf: error:"), p.stderr
+    for n in needles:
+        assert n in p.stderr, (n, p.stderr)
+
+
+def _sphere_cloud(path: Path, m=4000, seed=0):
+    rng = np.random.default_rng(seed)
+    d = rng.standard_normal((m, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    np.save(path, d * (0.1 + 5e-4 * rng.standard_normal((m, 1))))
+    return path
+
+
+def test_fit_writes_mesh_with_variance(tmp_path):
+    cloud = _sphere_cloud(tmp_path / "cloud.npy")
+    out = tmp_path / "fit.ply"
+    run("fit", cloud, "-o", out, "--resolution", 642, "--sigma", 5e-4, "--quiet", "--report", tmp_path / "r.json",
+        check=0)
+    md = read_mesh_data(out)
+    assert md.V.shape == (642, 3) and md.F.shape == (1280, 3)
+    var = md.vertex_properties["variance"]
+    assert np.all(var > 0) and np.all(np.isfinite(var))
+    # ~6 points per vertex at sigma 0.5 mm: the normal std is a fraction of sigma.
+    assert 1e-5 < np.sqrt(np.median(var)) < 5e-4
+    r = np.linalg.norm(md.V, axis=1)
+    assert abs(r.mean() - 0.1) < 2e-4
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["settings"]["n_vertices"] == 642
+
+
+def test_fuse_example_outputs(tmp_path):
+    out = tmp_path / "run"
+    run("fuse", EXAMPLE, "-o", out, "--resolution", 642, "--save-frames", "--quiet", check=0)
+    md = read_mesh_data(out / "surface.ply")
+    assert md.V.shape[0] == 642 and "variance" in md.vertex_properties
+    frames = sorted((out / "frames").iterdir())
+    assert [f.name for f in frames] == [f"{i:06d}.ply" for i in range(10)]
+    V0, F0 = read_mesh(frames[-1])
+    assert np.array_equal(F0, md.F) and np.allclose(V0, md.V)
+    rep = json.loads((out / "report.json").read_text())
+    assert len(rep["frames"]) == 10
+    row = rep["frames"][3]
+    for key in ("points_in", "outliers_rejected", "residual_rms", "solver_iterations", "seconds"):
+        assert key in row
+    assert row["points_in"] > 1000 and row["outliers_rejected"] > 0
+    assert rep["settings"]["memory"] == "sticky"
+
+
+@pytest.mark.parametrize("case", ["missing", "nan_pose", "empty_frames", "corrupt_ply", "bad_sigma_manifest"])
+def test_bad_input_fails_cleanly_and_keeps_outputs(tmp_path, case):
+    out = tmp_path / "out"
+    out.mkdir()
+    keep = out / "surface.ply"
+    keep.write_bytes(b"earlier result")
+    if case == "missing":
+        args, needle = [tmp_path / "nope.ply"], "nope.ply"
+    else:
+        cloud = _sphere_cloud(tmp_path / "c.npy", m=500)
+        man = {"frames": [{"points": "c.npy"}]}
+        needle = "manifest.json"
+        if case == "nan_pose":
+            man["frames"][0]["pose"] = [[1, 0, 0, float("nan")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+            text = json.dumps(man).replace("NaN", "NaN")
+        elif case == "empty_frames":
+            man = {"frames": []}
+            text = json.dumps(man)
+        elif case == "bad_sigma_manifest":
+            man["frames"][0]["sigma"] = -1.0
+            text = json.dumps(man)
+        else:
+            (tmp_path / "c.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\n"
+                                             b"property float x\nproperty float y\nproperty float z\nend_header\n" + b"\0" * 30)
+            man = {"frames": [{"points": "c.ply"}]}
+            text, needle = json.dumps(man), "c.ply"
+        assert cloud.exists()
+        (tmp_path / "manifest.json").write_text(text)
+        args = [tmp_path / "manifest.json"]
+    p = run("fuse", *args, "-o", out, "--quiet")
+    assert_clean_failure(p, needle)
+    assert keep.read_bytes() == b"earlier result"
+    p = run("fit", *args, "-o", out / "surface.ply", "--quiet")
+    assert_clean_failure(p, needle)
+    assert keep.read_bytes() == b"earlier result"
+
+
+def test_bad_options_are_usage_errors(tmp_path):
+    cloud = _sphere_cloud(tmp_path / "c.npy", m=200)
+    p = run("fuse", cloud, "-o", tmp_path / "o", "--sigma", "-1")
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--sigma" in p.stderr
+    p = run("fuse", cloud, "-o", tmp_path / "o", "--memory", "2")
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def _long_manifest(tmp_path: Path, n_frames: int) -> Path:
+    src = json.loads(EXAMPLE.read_text())
+    frames = []
+    for i in range(n_frames):
+        f = dict(src["frames"][i % len(src["frames"])])
+        f["points"] = str(EXAMPLE.parent / f["points"])
+        f["time"] = float(i)
+        frames.append(f)
+    man = dict(src, frames=frames)
+    p = tmp_path / "long.json"
+    p.write_text(json.dumps(man))
+    return p
+
+
+def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
+    man = _long_manifest(tmp_path, 16)
+    common = ["--resolution", 642, "--checkpoint-every", 1, "--quiet", "--variance", "off"]
+    ref = tmp_path / "ref"
+    run("fuse", man, "-o", ref, *common, check=0)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "surfkf", "fuse", str(man), "-o", str(out), *map(str, common)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    ckpt = out / "checkpoint.npz"
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        if ckpt.exists() and ckpt.stat().st_mtime > t0:
+            time.sleep(0.5)
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert not (out / "surface.ply").exists(), "the run finished before it could be killed"
+    # A different setting must be refused ...
+    p = run("fuse", man, "-o", out, *common, "--prior", "membrane", "--resume")
+    assert_clean_failure(p, "different")
+    # ... the same settings continue and reproduce the uninterrupted surface.
+    run("fuse", man, "-o", out, *common, "--resume", check=0)
+    Va, Fa = read_mesh(ref / "surface.ply")
+    Vb, Fb = read_mesh(out / "surface.ply")
+    assert np.array_equal(Fa, Fb)
+    assert np.abs(Va - Vb).max() <= 1e-9 * np.abs(Va).max()
+    rep = json.loads((out / "report.json").read_text())
+    assert [r["index"] for r in rep["frames"]] == list(range(16))
+
+
+def test_resume_without_checkpoint_is_refused(tmp_path):
+    p = run("fuse", EXAMPLE, "-o", tmp_path / "fresh", "--resume", "--quiet")
+    assert_clean_failure(p, "checkpoint")
+
+
+def _relax_manifest(tmp_path: Path, n_seen: int, n_empty: int) -> Path:
+    src = json.loads(EXAMPLE.read_text())
+    frames = []
+    for i in range(n_seen):
+        f = dict(src["frames"][i % len(src["frames"])])
+        f["points"] = str(EXAMPLE.parent / f["points"])
+        f["time"] = float(i)
+        frames.append(f)
+    frames += [{"points": None, "time": float(n_seen + k)} for k in range(n_empty)]
+    p = tmp_path / f"relax_{n_empty}.json"
+    p.write_text(json.dumps(dict(src, frames=frames)))
+    return p
+
+
+def test_rest_relaxes_and_sticky_keeps_shape_with_defaults(tmp_path):
+    seen = _relax_manifest(tmp_path, 10, 0)
+    occluded = _relax_manifest(tmp_path, 10, 50)
+    common = ["--resolution", 642, "--quiet", "--variance", "off"]
+    dist = {}
+    for mode in ("rest", "sticky"):
+        run("fuse", seen, "-o", tmp_path / f"{mode}_a", "--memory", mode, *common, check=0)
+        run("fuse", occluded, "-o", tmp_path / f"{mode}_b", "--memory", mode, *common, check=0)
+        Va, _ = read_mesh(tmp_path / f"{mode}_a" / "surface.ply")
+        Vb, _ = read_mesh(tmp_path / f"{mode}_b" / "surface.ply")
+        dist[mode] = float(np.sqrt(np.mean(np.sum((Va - Vb) ** 2, axis=1))))
+        dist[mode + "_size"] = float(np.sqrt(np.mean(np.sum((Va - Va.mean(0)) ** 2, axis=1))))
+    # 50 empty frames 1 s apart: the rest surface visibly relaxes ...
+    assert dist["rest"] >= 2.0 * dist["sticky"], dist
+    assert dist["rest"] > 1e-3, dist
+    # ... while the sticky one stays where it was (within 1.2x of its size, i.e. practically unchanged).
+    assert dist["sticky"] < 0.2 * dist["sticky_size"], dist
