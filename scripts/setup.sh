@@ -23,3 +23,16 @@ if ! "$PY" -c "import surfkf, open3d, pyamg, trimesh, pytest, matplotlib" >/dev/
   "$PY" -m pip install -q --disable-pip-version-check -e ".[test,plot]"
 fi
 "$PY" -c "import open3d" >/dev/null 2>&1 || { echo "[setup] ERROR: open3d does not import" >&2; exit 1; }
+
+# Optional: exact posterior variances by sparse selected inversion (PyPI 'selinv', built from
+# source against Debian's LAPACK with gfortran). Without it surfkf falls back to multigrid
+# sampling estimates, with their error stated.
+if ! "$PY" -c "import selinv" >/dev/null 2>&1 && [ "${SURFKF_NO_SELINV:-0}" != 1 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing the build tools for selinv (exact variances)"
+    (apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+        gfortran g++ cmake liblapack-dev libblas-dev >/dev/null) || echo "[setup] warning: build tools unavailable"
+  fi
+  "$PY" -m pip install -q --disable-pip-version-check "selinv==1.0.2" \
+    || echo "[setup] warning: selinv did not install; variances use the multigrid sampling estimate"
+fi

@@ -44,6 +44,8 @@ __all__ = ["FuseSettings", "FrameStats", "Fuser"]
 #: because the prior-dominated (unseen) regions are the hard part for multigrid; data-dominated
 #: rows are diagonally dominant and smoothed well by any hierarchy.
 PREPARE_FRACTION = 1e-3
+#: Default process noise (m / sqrt(s)) of 'sticky' fusion: a static object.
+STATIC_PROCESS_NOISE = 1e-5
 
 
 @dataclass
@@ -61,9 +63,12 @@ class FuseSettings:
         Contaminated-Gaussian sensor (eq. 35): outlier fraction estimated, none, or fixed.
     memory : 'rest', 'sticky' or float in [0, 1]
         Where the smoothness lives (sec. 4).
-    process_noise : float
+    process_noise : float or None
         Standard deviation of the random change of the surface per sqrt(second), metres
-        (``q = process_noise**2`` per second).  How fast the object may change.
+        (``q = process_noise**2`` per second).  How fast the object may change.  Default
+        (``None``): ``STATIC_PROCESS_NOISE`` in 'sticky' mode (a static object: long memory, best
+        averaging), the sensor sigma per sqrt(second) in 'rest' and blend modes (a deforming
+        object: the filter must be able to leave its rest shape to follow it).
     relax_time : float
         Time constant (seconds) with which the smoothest deformation relaxes toward the rest
         shape in 'rest' mode (faster for rougher ones).
@@ -83,7 +88,7 @@ class FuseSettings:
     measurement: str = "point-to-plane"
     outliers: object = "auto"
     memory: object = "sticky"
-    process_noise: float = 1e-5
+    process_noise: float | None = None
     relax_time: float = 10.0
     iterations: int = 4
     points_per_vertex: float = 6.0
@@ -100,7 +105,8 @@ class FuseSettings:
             raise InputError(f"outliers: expected 'auto', 'off' or a fraction in (0, 1), got {self.outliers!r}")
         if not (self.memory in ("rest", "sticky") or (isinstance(self.memory, float) and 0 <= self.memory <= 1)):
             raise InputError(f"memory: expected 'rest', 'sticky' or a blend in [0, 1], got {self.memory!r}")
-        as_positive(self.process_noise, "process_noise", allow_zero=True)
+        if self.process_noise is not None:
+            as_positive(self.process_noise, "process_noise", allow_zero=True)
         as_positive(self.relax_time, "relax_time")
         if int(self.iterations) < 1:
             raise InputError(f"iterations: expected >= 1, got {self.iterations}")
@@ -164,8 +170,12 @@ class Fuser:
             self._build(as_positive(info_density, "info_density"))
 
     # -- construction -------------------------------------------------------------------------
-    def _build(self, info_density: float) -> None:
+    def _build(self, info_density: float, sigma_ref: float | None = None) -> None:
         st = self.settings
+        q = st.process_noise
+        if q is None:
+            q = STATIC_PROCESS_NOISE if st.memory == "sticky" else float(sigma_ref or 1e-3)
+        self.process_noise = q
         n = self.template.n_vertices
         self.lam = smoothness_weight(info_density, self.smoothing, st.prior)
         K = (self.lam * self._K_unit).tocsr()
@@ -176,7 +186,7 @@ class Fuser:
             # From the full K: a blend alpha then relaxes 1 / (1 - alpha) times slower than 'rest'.
             damping = relaxation_damping(K, st.relax_time, dt=1.0)
         dyn = LagrangianDynamics(
-            K_F, damping=damping, rest=np.zeros(n), process_noise=st.process_noise**2,
+            K_F, damping=damping, rest=np.zeros(n), process_noise=q**2,
             solver_options=dict(order=prior_order(st.prior), coordinates=self.X0, rtol=1e-8),
         )
         # A whisper of information on the template keeps K_s + S' definite on the prior's null
@@ -259,7 +269,7 @@ class Fuser:
                 return stats
             seen = self.template.closest_points(P).face
             area = self.template.face_areas[np.unique(seen)].sum()
-            self._build(float(np.sum(1.0 / s**2) / max(area, 1e-300)))
+            self._build(float(np.sum(1.0 / s**2) / max(area, 1e-300)), float(np.median(s)))
         dt = 0.0 if self.time is None else t - self.time
         self.kf.predict(dt)
         self.time = t
@@ -334,7 +344,8 @@ class Fuser:
         snap = self.kf.snapshot()
         snap.pop("information")  # a string (always 'diagonal' here): not storable without pickle
         out = {f"kf_{k}": np.asarray(v) for k, v in snap.items()}
-        out.update(built=np.array(1), lam_density=np.array(self._density()), frames_done=np.array(self.frames_done),
+        out.update(built=np.array(1), lam_density=np.array(self._density()), process_noise=np.array(self.process_noise),
+                   frames_done=np.array(self.frames_done),
                    time=np.array(self.time), rng_state=np.frombuffer(repr(self._rng.bit_generator.state).encode(), np.uint8))
         return out
 
@@ -350,7 +361,7 @@ class Fuser:
         self.time = None if np.isnan(tm) else tm
         if int(arrays["built"]) == 0:
             return
-        self._build(float(arrays["lam_density"]))
+        self._build(float(arrays["lam_density"]), float(arrays["process_noise"]))
         snap = {k[3:]: np.array(v) for k, v in arrays.items() if k.startswith("kf_")}
         snap["information"] = np.array(self.kf.information)
         self.kf.restore(snap)

@@ -25,7 +25,7 @@ from .errors import InputError, ResumeError
 __all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
 
 CHECKPOINT = "checkpoint.npz"
-PREVIEW_FRAMES = 20
+PREVIEW_FRAMES = 10
 PREVIEW_POINTS = 200_000
 
 
@@ -47,9 +47,12 @@ def add_fuse_parser(sub, add_model_options) -> None:
     p.add_argument("--memory", default="sticky", type=_memory_arg,
                    help="where smoothness lives: sticky (the surface keeps what it has seen), rest (it relaxes to "
                         "the template when data vanish) or a blend in [0, 1] (1 = sticky) [default: sticky]")
-    p.add_argument("--process-noise", type=_nonneg, default=d.process_noise, metavar="M_PER_SQRT_S",
+    from .fuse import STATIC_PROCESS_NOISE
+
+    p.add_argument("--process-noise", type=_nonneg, default=None, metavar="M_PER_SQRT_S",
                    help="how fast the object may change: standard deviation of its random change per sqrt(second), "
-                        f"metres [default: {d.process_noise:g}]")
+                        f"metres [default: {STATIC_PROCESS_NOISE:g} with --memory sticky (a static object), the "
+                        "sensor sigma with rest or a blend (a deforming object)]")
     p.add_argument("--relax-time", type=_pos, default=d.relax_time, metavar="SECONDS",
                    help="time constant of the relaxation to the rest shape in rest/blend mode; with frames 1 s apart "
                         f"50 empty frames relax the smoothest deformation by exp(-50/T) [default: {d.relax_time:g} s]")

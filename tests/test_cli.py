@@ -140,7 +140,8 @@ def _long_manifest(tmp_path: Path, n_frames: int) -> Path:
 
 
 def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
-    man = _long_manifest(tmp_path, 16)
+    n = 60
+    man = _long_manifest(tmp_path, n)
     common = ["--resolution", 642, "--checkpoint-every", 1, "--quiet", "--variance", "off"]
     ref = tmp_path / "ref"
     run("fuse", man, "-o", ref, *common, check=0)
@@ -150,10 +151,9 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     ckpt = out / "checkpoint.npz"
     t0 = time.time()
     while time.time() - t0 < 120:
-        if ckpt.exists() and ckpt.stat().st_mtime > t0:
-            time.sleep(0.5)
+        if ckpt.exists():
             break
-        time.sleep(0.05)
+        time.sleep(0.005)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert not (out / "surface.ply").exists(), "the run finished before it could be killed"
@@ -167,7 +167,7 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     assert np.array_equal(Fa, Fb)
     assert np.abs(Va - Vb).max() <= 1e-9 * np.abs(Va).max()
     rep = json.loads((out / "report.json").read_text())
-    assert [r["index"] for r in rep["frames"]] == list(range(16))
+    assert [r["index"] for r in rep["frames"]] == list(range(n))
 
 
 def test_resume_without_checkpoint_is_refused(tmp_path):
@@ -175,34 +175,59 @@ def test_resume_without_checkpoint_is_refused(tmp_path):
     assert_clean_failure(p, "checkpoint")
 
 
-def _relax_manifest(tmp_path: Path, n_seen: int, n_empty: int) -> Path:
-    src = json.loads(EXAMPLE.read_text())
-    frames = []
-    for i in range(n_seen):
-        f = dict(src["frames"][i % len(src["frames"])])
-        f["points"] = str(EXAMPLE.parent / f["points"])
-        f["time"] = float(i)
-        frames.append(f)
-    frames += [{"points": None, "time": float(n_seen + k)} for k in range(n_empty)]
-    p = tmp_path / f"relax_{n_empty}.json"
-    p.write_text(json.dumps(dict(src, frames=frames)))
-    return p
+def _bump_manifests(tmp_path: Path, n_empty: int = 50):
+    """All-round still phase, then a bump rising to its full height while two sensors watch;
+    the second manifest adds ``n_empty`` frames without data, 1 s apart."""
+    from surfkf.shapes import TravellingBump, blob
+    from surfkf.simulate import Intrinsics, deforming_sequence, write_sequence
+
+    V0, F = blob(3)
+    n_still, n_moving = 10, 6
+    # Half a bump period over the moving phase: at its last instant the bump is at full height.
+    bump = TravellingBump(height=0.012, width=0.03, t_start=n_still, t_end=n_still + 2 * (n_moving - 1))
+    seq = deforming_sequence(V0, F, n_still=n_still, n_moving=n_moving, bump=bump,
+                             intrinsics=Intrinsics.from_fov(64, 48, 40.0), sigma=5e-4, rng=3)
+    man = write_sequence(tmp_path / "seq", seq, kind="points", sigma=5e-4)
+    data = json.loads(man.read_text())
+    last = data["frames"][-1]["time"]
+    empty = dict(data, frames=data["frames"] + [{"points": None, "time": last + 1.0 + k} for k in range(n_empty)])
+    occluded = man.with_name("occluded.json")
+    occluded.write_text(json.dumps(empty))
+    return man, occluded
 
 
 def test_rest_relaxes_and_sticky_keeps_shape_with_defaults(tmp_path):
-    seen = _relax_manifest(tmp_path, 10, 0)
-    occluded = _relax_manifest(tmp_path, 10, 50)
-    common = ["--resolution", 642, "--quiet", "--variance", "off"]
+    seen, occluded = _bump_manifests(tmp_path)
+    common = ["--quiet", "--variance", "off"]
     dist = {}
     for mode in ("rest", "sticky"):
         run("fuse", seen, "-o", tmp_path / f"{mode}_a", "--memory", mode, *common, check=0)
         run("fuse", occluded, "-o", tmp_path / f"{mode}_b", "--memory", mode, *common, check=0)
         Va, _ = read_mesh(tmp_path / f"{mode}_a" / "surface.ply")
         Vb, _ = read_mesh(tmp_path / f"{mode}_b" / "surface.ply")
-        dist[mode] = float(np.sqrt(np.mean(np.sum((Va - Vb) ** 2, axis=1))))
-        dist[mode + "_size"] = float(np.sqrt(np.mean(np.sum((Va - Va.mean(0)) ** 2, axis=1))))
-    # 50 empty frames 1 s apart: the rest surface visibly relaxes ...
+        dist[mode] = float(np.abs(Va - Vb).max())
+    # 50 empty frames 1 s apart: the rest surface visibly relaxes (the bump sinks back toward
+    # the rest shape) ...
     assert dist["rest"] >= 2.0 * dist["sticky"], dist
-    assert dist["rest"] > 1e-3, dist
-    # ... while the sticky one stays where it was (within 1.2x of its size, i.e. practically unchanged).
-    assert dist["sticky"] < 0.2 * dist["sticky_size"], dist
+    assert dist["rest"] > 2e-3, dist
+    # ... while the sticky one stays where it was.
+    assert dist["sticky"] < 1e-4, dist
+
+
+def test_sample_writes_samples_envelope_and_picture(tmp_path):
+    cloud = _sphere_cloud(tmp_path / "c.npy", m=3000)
+    out = tmp_path / "s"
+    run("sample", cloud, "-o", out, "--resolution", 642, "-n", 3, "--sigma", 5e-4, "--quiet", check=0)
+    mean = read_mesh_data(out / "mean.ply")
+    var = mean.vertex_properties["variance"]
+    lo, _ = read_mesh(out / "envelope_minus.ply")
+    hi, _ = read_mesh(out / "envelope_plus.ply")
+    # The envelope is +-2 sigma along the normals: its half-width is 2 std everywhere.
+    assert np.allclose(np.linalg.norm(hi - lo, axis=1) / 2, 2 * np.sqrt(var), rtol=1e-6)
+    S = np.stack([read_mesh(out / f"sample_{j:03d}.ply")[0] for j in range(3)])
+    dev = np.linalg.norm(S - mean.V[None], axis=2)
+    # Samples scatter by about one posterior std (not 0, not the noise sigma).
+    assert 0.3 < np.median(dev / np.sqrt(var)[None]) < 2.0
+    assert (out / "std.png").stat().st_size > 10_000
+    p = run("sample", "-o", tmp_path / "p", "--kind", "posterior")
+    assert_clean_failure(p, "INPUT")
