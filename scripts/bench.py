@@ -12,8 +12,8 @@ Datasets
 
 Methods
 -------
-* ``surfkf fit`` / ``surfkf fuse``: the command line with default settings, on the written manifest
-  (or ``bun.conf``); seconds are wall-clock of the whole process.
+* ``surfkf fit`` / ``surfkf fuse``: the command line (``surfkf.cli.main``, in process) with default
+  settings on the written manifest (or ``bun.conf``); seconds exclude interpreter start-up.
 * ``poisson``: statistical outlier removal, PCA normals oriented toward the sensor origins
   (bunny: propagated consistently over a tangent-plane graph, no origins there), depths x
   density-trim quantiles; the setting with the best chamfer is reported (an oracle choice: it
@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -61,16 +60,21 @@ def _score(V, F, Vg, Fg, n_samples):
                 closed=bool(is_closed(F)), n_vertices=int(np.asarray(V).shape[0]))
 
 
-def _cli(*args, timeout=1800):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+def _cli(*args):
+    """Run ``surfkf ARGS`` in this process (same code path as the shell command, without the
+    interpreter/open3d start-up of a few seconds); returns wall-clock seconds."""
+    from surfkf.cli import main as surfkf_main
+
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "surfkf", *map(str, args)], capture_output=True, text=True,
-                       cwd=ROOT, env=env, timeout=timeout)
+    code = surfkf_main([str(a) for a in args])
     dt = time.perf_counter() - t0
-    if p.returncode != 0:
-        raise RuntimeError(f"surfkf {' '.join(map(str, args))} failed ({p.returncode}):\n{p.stderr[-2000:]}")
-    return dt, p.stderr
+    if code != 0:
+        raise RuntimeError(f"surfkf {' '.join(map(str, args))} failed with exit code {code}")
+    return dt, ""
+
+
+def _log(msg):
+    print(msg, flush=True)
 
 
 def _row(method, setting, seconds, metrics, **extra):
@@ -80,7 +84,7 @@ def _row(method, setting, seconds, metrics, **extra):
     return r
 
 
-def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, log=print):
+def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, log=_log):
     from surfkf.io import read_mesh
 
     if fit:
@@ -98,7 +102,7 @@ def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, log=pr
     log(f"  surfkf fuse: {dt:.1f} s, chamfer {rows[-1]['chamfer'] * 1e3:.3f} mm")
 
 
-def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origins", log=print):
+def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origins", log=_log):
     """Sweep; choose by chamfer on a cheap score, rescore the winner with the full sample count."""
     pcd, t_prep = bench_peers.prepare_oriented_cloud(P, O, orient=orient)
     cands = bench_peers.poisson_sweep(pcd, depths, trims)
@@ -125,7 +129,7 @@ def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origin
 # datasets
 
 
-def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=print) -> list:
+def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log) -> list:
     from surfkf.shapes import blob
     from surfkf.simulate import Intrinsics, depth_scan_to_points, static_sequence, write_sequence
 
@@ -159,7 +163,7 @@ def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=print) -> l
     return rows
 
 
-def bunny(out: Path, quick: bool, n_samples: int, log=print) -> list | None:
+def bunny(out: Path, quick: bool, n_samples: int, log=_log) -> list | None:
     conf = BUNNY / "data" / "bun.conf"
     gt = BUNNY / "reconstruction" / "bun_zipper.ply"
     if not (conf.exists() and gt.exists()):

@@ -91,7 +91,8 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
                    help="range noise standard deviation in metres [default: the manifest's, else 0.001]")
     p.add_argument("--measurement", choices=("spring", "slippery", "point-to-plane"), default=None,
                    help="data attachment: fixed springs at the closest point, slippery springs (Appendix B, "
-                        "eq. 37) or their point-to-plane limit")
+                        "eq. 37; fit only) or their point-to-plane limit [default: spring for fit, "
+                        "point-to-plane for fuse]")
     p.add_argument("--outliers", type=_outliers, default="auto",
                    help="contaminated-Gaussian sensor (eq. 35): auto (epsilon estimated), off, or a fixed "
                         "outlier fraction [default: auto]")

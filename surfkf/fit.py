@@ -112,7 +112,8 @@ class _DataModel:
 
     def __init__(self, P, s, measurement, outliers):
         self.P, self.s, self.measurement, self.outliers = P, s, measurement, outliers
-        self.kind = "spring" if measurement == "spring" else "point-to-plane"
+        self.kind = "point-to-plane" if measurement == "point-to-plane" else "spring"
+        self.areas = None  # slippery: the quadrature measure, frozen with the sensor model
         self.model = None
         self.frozen = False
         self.start = None
@@ -144,6 +145,8 @@ class _DataModel:
     def terms(self, mesh, N):
         """``(Measurement, true data energy, inlier probabilities or None)`` at ``mesh``."""
         if self.outliers == "off":
+            if self.measurement == "slippery":
+                return self._slippery(mesh, N, self.P, self.s, None)
             att = mesh.closest_points(self.P)
             make = spring_terms if self.kind == "spring" else point_to_plane_terms
             meas = make(mesh, self.P, self.s, att, N)
@@ -166,8 +169,22 @@ class _DataModel:
                                                  scale_bounds=(lo, ROBUST_MAX_SCALE)).model
             else:
                 self.model = ContaminatedGaussian(s * lo, epsilon=float(self.outliers))
+        if self.measurement == "slippery":
+            return self._slippery(mesh, N, P, None, self.model)
         meas, st = robust_terms(mesh, P, self.model, att, N, kind=self.kind)
         return meas, st.energy, st.responsibilities
+
+    def _slippery(self, mesh, N, P, s, model):
+        """Slippery springs (eqs. 36-37), Gaussian or contaminated-Gaussian kernel."""
+        from .slippery import slippery_terms
+
+        if self.frozen and self.areas is None:
+            self.areas = mesh.face_areas.copy()  # a fixed measure keeps the EM bound exact
+        if model is None:
+            meas, st = slippery_terms(mesh, P, s, N, areas=self.areas)
+            return meas, st.energy, None
+        meas, st = slippery_terms(mesh, P, None, N, kernel=model, areas=self.areas)
+        return meas, st.energy, 1.0 - st.outlier
 
 
 def fit_surface(
@@ -205,8 +222,10 @@ def fit_surface(
     smoothing : float, optional
         Smoothing length ``ell`` in metres (see :func:`surfkf.prior.smoothness_weight`);
         default: the template's mean edge length.
-    measurement : {'spring', 'point-to-plane'}
-        Fixed-attachment springs (monotone MM iteration) or point-to-plane springs.
+    measurement : {'spring', 'point-to-plane', 'slippery'}
+        Fixed-attachment springs at the closest point (monotone MM iteration), point-to-plane
+        springs, or slippery springs (eqs. 36-37: the attachment marginalized over nearby
+        triangles; EM, monotone once the measure is frozen).
     outliers : 'auto', 'off' or float
         Contaminated-Gaussian sensor (eq. 35) with parameters estimated by EM (``'auto'``),
         plain Gaussian springs (``'off'``), or a fixed outlier fraction.
@@ -248,8 +267,8 @@ def fit_surface(
         s = as_sigma(sigma, P.shape[0])
     if P.shape[0] < 4:
         raise InputError(f"points: a fit needs at least 4 points, got {P.shape[0]}")
-    if measurement not in ("spring", "point-to-plane"):
-        raise InputError(f"measurement: expected 'spring' or 'point-to-plane', got {measurement!r}")
+    if measurement not in ("spring", "point-to-plane", "slippery"):
+        raise InputError(f"measurement: expected 'spring', 'point-to-plane' or 'slippery', got {measurement!r}")
     if not (outliers in ("auto", "off") or (isinstance(outliers, float) and 0.0 < outliers < 1.0)):
         raise InputError(f"outliers: expected 'auto', 'off' or a fraction in (0, 1), got {outliers!r}")
     prior_order(prior)

@@ -57,8 +57,9 @@ class FuseSettings:
     prior : {'thin-plate', 'membrane'}
     smoothing : float or None
         Smoothing length in metres (default: the template's mean edge length).
-    measurement : {'point-to-plane', 'spring', 'slippery'}
-        Data attachment (default point-to-plane, the limit of slippery springs).
+    measurement : {'point-to-plane', 'spring'}
+        Data attachment (default point-to-plane, the tangentially free limit of slippery springs;
+        full slippery springs are available in :func:`surfkf.fit.fit_surface`).
     outliers : 'auto', 'off' or float
         Contaminated-Gaussian sensor (eq. 35): outlier fraction estimated, none, or fixed.
     memory : 'rest', 'sticky' or float in [0, 1]
@@ -99,8 +100,9 @@ class FuseSettings:
         prior_order(self.prior)
         if self.smoothing is not None:
             as_positive(self.smoothing, "smoothing")
-        if self.measurement not in ("point-to-plane", "spring", "slippery"):
-            raise InputError(f"measurement: expected point-to-plane, spring or slippery, got {self.measurement!r}")
+        if self.measurement not in ("point-to-plane", "spring"):
+            raise InputError(f"measurement: fuse supports point-to-plane (the limit of slippery springs) or "
+                             f"spring, got {self.measurement!r}")
         if not (self.outliers in ("auto", "off") or (isinstance(self.outliers, float) and 0 < self.outliers < 1)):
             raise InputError(f"outliers: expected 'auto', 'off' or a fraction in (0, 1), got {self.outliers!r}")
         if not (self.memory in ("rest", "sticky") or (isinstance(self.memory, float) and 0 <= self.memory <= 1)):

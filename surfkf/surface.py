@@ -70,6 +70,11 @@ def barycentric_matrix(F: np.ndarray, face: np.ndarray, bary: np.ndarray, n_vert
     return sp.csr_matrix((bary.ravel(), (rows, cols)), shape=(m, n_vertices))
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
 class TriMesh:
     """A triangle mesh ``(V, F)`` with cached geometry and closest-point queries.
 
@@ -103,38 +108,33 @@ class TriMesh:
         """A new mesh with the same faces and new vertex positions."""
         return TriMesh(V, self.F)
 
+    # Geometry delegates to the plain functions of surfkf.mesh_energy (cached, read-only).
     @cached_property
     def face_normals(self) -> np.ndarray:
         """(m, 3) float64 unit face normals (zero for degenerate faces)."""
-        a, b, c = (self.V[self.F[:, k]] for k in range(3))
-        n = np.cross(b - a, c - a)
-        ln = np.linalg.norm(n, axis=1, keepdims=True)
-        return np.divide(n, ln, out=np.zeros_like(n), where=ln > 0)
+        from .mesh_energy import face_normals
+
+        return _frozen(face_normals(self.V, self.F))
 
     @cached_property
     def face_areas(self) -> np.ndarray:
         """(m,) float64 triangle areas."""
-        a, b, c = (self.V[self.F[:, k]] for k in range(3))
-        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        from .mesh_energy import face_areas
+
+        return _frozen(face_areas(self.V, self.F))
 
     @cached_property
     def vertex_normals(self) -> np.ndarray:
         """(n, 3) float64 area-weighted unit vertex normals."""
-        a, b, c = (self.V[self.F[:, k]] for k in range(3))
-        fn = np.cross(b - a, c - a)  # length = 2 * area: area weighting for free
-        N = np.zeros_like(self.V)
-        for k in range(3):
-            np.add.at(N, self.F[:, k], fn)
-        ln = np.linalg.norm(N, axis=1, keepdims=True)
-        return np.divide(N, ln, out=np.zeros_like(N), where=ln > 0)
+        from .mesh_energy import vertex_normals
+
+        return _frozen(vertex_normals(self.V, self.F))
 
     @cached_property
     def vertex_areas(self) -> np.ndarray:
         """(n,) float64 barycentric (one third of adjacent face areas) vertex areas."""
-        A = np.zeros(self.n_vertices)
-        for k in range(3):
-            np.add.at(A, self.F[:, k], self.face_areas / 3.0)
-        return A
+        A = np.bincount(self.F.ravel(), weights=np.repeat(self.face_areas / 3.0, 3), minlength=self.n_vertices)
+        return _frozen(A)
 
     @cached_property
     def mean_edge_length(self) -> float:
