@@ -163,7 +163,7 @@ def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log) -> li
     return rows
 
 
-def bunny(out: Path, quick: bool, n_samples: int, log=_log) -> list | None:
+def bunny(out: Path, quick: bool, n_samples: int, log=_log, *, with_fit: bool = False) -> list | None:
     conf = BUNNY / "data" / "bun.conf"
     gt = BUNNY / "reconstruction" / "bun_zipper.ply"
     if not (conf.exists() and gt.exists()):
@@ -190,7 +190,7 @@ def bunny(out: Path, quick: bool, n_samples: int, log=_log) -> list | None:
     P = np.vstack(clouds)
     log(f"bunny: {len(clouds)} scans, {P.shape[0]} points, truth {Vg.shape[0]} vertices")
     rows: list = []
-    _run_surfkf(rows, inputs, work, Vg, Fg, n_samples, fit=not quick, log=log)
+    _run_surfkf(rows, inputs, work, Vg, Fg, n_samples, fit=with_fit and not quick, log=log)
     depths, trims = ((6,), (0.0,)) if quick else ((7, 8, 9), (0.0, 0.01, 0.02, 0.05, 0.1))
     _run_poisson(rows, P, None, Vg, Fg, n_samples, depths, trims, orient="tangent", log=log)
     return rows
@@ -257,6 +257,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     ap.add_argument("--modes", default="ray,box", help="synthetic outlier modes, comma-separated [default: ray,box]")
     ap.add_argument("--no-bunny", action="store_true", help="skip the Stanford bunny")
+    ap.add_argument("--bunny-fit", action="store_true",
+                    help="also run 'surfkf fit' on the bunny (slow: > 5 min on 2 cores)")
+    ap.add_argument("--merge", default=None, metavar="RESULTS.json",
+                    help="add the datasets of an earlier results.json to this run's tables")
     ap.add_argument("--samples", type=int, default=None,
                     help="surface samples per mesh for the metrics [default: 200000, --quick 5000]")
     args = ap.parse_args(argv)
@@ -269,7 +273,11 @@ def main(argv=None) -> int:
     for mode in [m for m in args.modes.split(",") if m]:
         results["datasets"][f"synthetic-{mode}"] = synthetic(mode, out, args.quick, n_samples)
     if not args.no_bunny:
-        results["datasets"]["bunny"] = bunny(out, args.quick, n_samples)
+        results["datasets"]["bunny"] = bunny(out, args.quick, n_samples, with_fit=args.bunny_fit)
+    if args.merge:
+        old = json.loads(Path(args.merge).read_text())
+        results["datasets"] = {**old["datasets"], **results["datasets"]}
+        results["command"] = old["command"] + " && " + results["command"]
     results["total_seconds"] = time.perf_counter() - t0
     results["figures"] = figures(results, out)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")

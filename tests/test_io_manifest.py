@@ -23,7 +23,7 @@ from surfkf.io import (
     write_points_ply,
 )
 
-BUNNY = Path("/work/shared/data/stanford_bunny")
+BUNNY = Path(__file__).resolve().parents[2] / "shared" / "data" / "stanford_bunny"
 needs_bunny = pytest.mark.skipif(not (BUNNY / "data" / "bun.conf").exists(), reason="Stanford bunny data absent")
 
 

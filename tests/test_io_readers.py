@@ -27,7 +27,7 @@ from surfkf.io import (
 )
 from surfkf.io.pcd import lzf_decompress
 
-BUNNY = Path("/work/shared/data/stanford_bunny")
+BUNNY = Path(__file__).resolve().parents[2] / "shared" / "data" / "stanford_bunny"
 needs_bunny = pytest.mark.skipif(not (BUNNY / "data" / "bun000.ply").exists(), reason="Stanford bunny data absent")
 
 
