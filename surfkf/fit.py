@@ -346,6 +346,7 @@ def fit_surface(
     result.energy[-1] = Ep + E_data
     result.system = (Ap + meas.normal_equations()[0]).tocsr()
     result.settings["frozen_at"] = frozen_at
+    result.settings["smoothing"] = ell
     result.settings["prior_weight"] = lam
     result.mesh = mesh
     return result

@@ -163,6 +163,8 @@ def run_fuse(args) -> int:
     ckpt = outdir / CHECKPOINT
     rows: list = []
     dropped_total = 0
+    template_seconds = 0.0
+    t_start = time.perf_counter()
     if args.resume:
         if not ckpt.exists():
             raise ResumeError(f"{ckpt}: no checkpoint to resume from (run without --resume first)")
@@ -180,6 +182,7 @@ def run_fuse(args) -> int:
         outdir.mkdir(parents=True, exist_ok=True)
         P0, origins = _preview(seq, args.sigma)
         template = make_template(args.template, P0, resolution=args.resolution, origins=origins)
+        t_tmpl = time.perf_counter()
         if args.template in ("auto", "sphere", "plane"):
             # A generated template is first fitted (robustly) to the first frames, so the filter
             # starts near the data and its rest shape is the object as first seen.
@@ -187,6 +190,7 @@ def run_fuse(args) -> int:
             template = fit_surface(P0, s0, template, prior=settings.prior, smoothing=settings.smoothing,
                                    outliers=settings.outliers, max_iterations=40).mesh
         fuser = Fuser(template, settings)
+        template_seconds = time.perf_counter() - t_tmpl
     if args.save_frames:
         (outdir / "frames").mkdir(parents=True, exist_ok=True)
 
@@ -201,7 +205,6 @@ def run_fuse(args) -> int:
     old = signal.signal(signal.SIGTERM, on_term)
     bar = Progress(len(seq), "fusing", quiet=args.quiet)
     last_ckpt = time.perf_counter()
-    t_start = time.perf_counter()
     default_sigma = args.sigma if args.sigma is not None else 0.001
     warned = False
     try:
@@ -242,7 +245,7 @@ def run_fuse(args) -> int:
         command="fuse", inputs=[str(x) for x in args.inputs], n_frames=len(seq),
         n_vertices=fuser.template.n_vertices, template=str(args.template), settings=settings.to_dict(),
         prior_weight=fuser.lam, smoothing=fuser.smoothing, n_dropped_nonfinite=dropped_total,
-        seconds=time.perf_counter() - t_start, frames=rows,
+        seconds=time.perf_counter() - t_start, template_seconds=template_seconds, frames=rows,
     ))
     _log(args, f"surfkf fuse: {len(seq)} frames -> {outdir / 'surface.ply'} ({fuser.template.n_vertices} vertices)")
     return 0

@@ -106,9 +106,10 @@ def sphere_template(points, resolution=None) -> TriMesh:
         raise InputError("points: all points coincide; cannot size a template")
     target = _target_vertices(P.shape[0], resolution)
     if target < 0:  # a spacing: an icosphere level-k edge is about 1.1 * R / 2**k
-        k = int(np.ceil(np.log2(max(1.1 * radius / float(resolution), 1.0))))
+        k = int(np.round(np.log2(max(1.1 * radius / float(resolution), 1.0))))
     else:
-        k = int(np.ceil(np.log((max(target, 12) - 2) / 10.0) / np.log(4.0)))
+        # Nearest level in log scale (levels are 4x apart), not the next one up.
+        k = int(np.round(np.log((max(target, 12) - 2) / 10.0) / np.log(4.0)))
     V, F = icosphere(int(np.clip(k, 1, 8)), radius, c)
     return TriMesh(V, F)
 
