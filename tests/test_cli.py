@@ -231,3 +231,25 @@ def test_sample_writes_samples_envelope_and_picture(tmp_path):
     assert (out / "std.png").stat().st_size > 10_000
     p = run("sample", "-o", tmp_path / "p", "--kind", "posterior")
     assert_clean_failure(p, "INPUT")
+
+
+def test_ctrl_c_writes_checkpoint_and_exits_130(tmp_path):
+    man = _long_manifest(tmp_path, 400)
+    out = tmp_path / "int"
+    (out).mkdir()
+    (out / "surface.ply").write_bytes(b"earlier")
+    proc = subprocess.Popen([sys.executable, "-m", "surfkf", "fuse", str(man), "-o", str(out), "--resolution", "642",
+                             "--checkpoint-every", "50", "--quiet", "--variance", "off"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not (out / "checkpoint.npz").exists() and time.time() - t0 < 120:  # into the frame loop
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "--resume" in err
+    from surfkf.io import load_checkpoint
+
+    arrays, _ = load_checkpoint(out / "checkpoint.npz")
+    assert 50 <= int(arrays["frames_done"]) < 400  # the run stopped early, with its state saved
+    assert (out / "surface.ply").read_bytes() == b"earlier"
