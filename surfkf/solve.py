@@ -15,7 +15,7 @@ a CG preconditioner with one symmetric Gauss-Seidel sweep before and after each 
 
 * membrane (order 1) systems: smoothed aggregation with the constants as near-null space.  It
   takes 6-10 CG iterations where classical Ruge-Stuben AMG (``method='rs'``) takes 5-8, but its
-  operator complexity is 1.1 instead of 2.0, so a per-scan update + solve is 1.6-2x faster and
+  operator complexity is 1.1 instead of 2.0, so a per-scan update + solve is 1.5-2.7x faster and
   the hierarchy half as large;
 * thin-plate (order 2) systems: smoothed aggregation with the near-null space ``B = {1, x, y}``
   (meshes ``{1, x, y, z}``) and energy-minimizing prolongation smoothing; pyamg's default
@@ -257,8 +257,8 @@ class MapSolver:
 
         pyamg keeps smoothed-aggregation coarse levels (and P, R) as BSR matrices with one block
         column per near-null vector, smoothed by block Gauss-Seidel.  In CSR with point
-        Gauss-Seidel the V-cycle needs the same number of CG iterations and costs about a third
-        less (measured: ``scripts/bench_solver.py``, ``docs/solver.md``).
+        Gauss-Seidel the V-cycle needs the same number of CG iterations and a cold solve takes
+        10-40 % less time (measured: ``scripts/bench_solver.py``, ``docs/solver.md``).
         """
         from pyamg.multilevel import coarse_grid_solver
         from pyamg.relaxation.smoothing import change_smoothers
