@@ -277,7 +277,6 @@ def fit_surface(
     mesh = tmpl
     K = prior_stiffness(tmpl, prior)
     ell = tmpl.mean_edge_length if smoothing is None else as_positive(smoothing, "smoothing")
-    w = 1.0 / s**2
     data = _DataModel(P, s, measurement, outliers)
     result = FitResult(mesh, tmpl, settings=dict(
         template=template if isinstance(template, str) else "mesh", n_vertices=tmpl.n_vertices,

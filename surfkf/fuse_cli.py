@@ -104,7 +104,7 @@ def _settings_from_args(args):
     ).validate()
 
 
-def _preview(seq, default_sigma):
+def _preview(seq):
     """Points of the first frames (subsampled) and sensor origins: to place and size the template."""
     clouds, origins = [], []
     for fr in seq[:PREVIEW_FRAMES]:
@@ -180,7 +180,7 @@ def run_fuse(args) -> int:
         _log(args, f"surfkf fuse: resuming after frame {fuser.frames_done - 1} of {len(seq)}")
     else:
         outdir.mkdir(parents=True, exist_ok=True)
-        P0, origins = _preview(seq, args.sigma)
+        P0, origins = _preview(seq)
         template = make_template(args.template, P0, resolution=args.resolution, origins=origins)
         t_tmpl = time.perf_counter()
         if args.template in ("auto", "sphere", "plane"):

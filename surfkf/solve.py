@@ -258,7 +258,7 @@ class MapSolver:
         pyamg keeps smoothed-aggregation coarse levels (and P, R) as BSR matrices with one block
         column per near-null vector, smoothed by block Gauss-Seidel.  In CSR with point
         Gauss-Seidel the V-cycle needs the same number of CG iterations and a cold solve takes
-        10-40 % less time (measured: ``scripts/bench_solver.py``, ``docs/solver.md``).
+        5-30 % less time (measured: ``scripts/bench_solver.py``, ``docs/solver.md``).
         """
         from pyamg.multilevel import coarse_grid_solver
         from pyamg.relaxation.smoothing import change_smoothers
