@@ -25,7 +25,7 @@ vanish) or a blend ``alpha`` in [0, 1] (see :func:`surfkf.kalman.memory_model`).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -134,7 +134,6 @@ class FrameStats:
     linearizations: int = 0
     solver_iterations: int = 0
     seconds: float = 0.0
-    extra: dict = field(default_factory=dict)
 
 
 class Fuser:

@@ -30,6 +30,7 @@ PREVIEW_POINTS = 200_000
 
 
 def add_fuse_parser(sub, add_model_options) -> None:
+    from .cli import _memory, _nonneg_float, _positive_float
     from .fuse import FuseSettings
 
     d = FuseSettings()
@@ -44,16 +45,16 @@ def add_fuse_parser(sub, add_model_options) -> None:
                         "manifest, or a Stanford .conf file")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output folder (created if needed)")
     add_model_options(p)
-    p.add_argument("--memory", default="sticky", type=_memory_arg,
+    p.add_argument("--memory", default="sticky", type=_memory,
                    help="where smoothness lives: sticky (the surface keeps what it has seen), rest (it relaxes to "
                         "the template when data vanish) or a blend in [0, 1] (1 = sticky) [default: sticky]")
     from .fuse import STATIC_PROCESS_NOISE
 
-    p.add_argument("--process-noise", type=_nonneg, default=None, metavar="M_PER_SQRT_S",
+    p.add_argument("--process-noise", type=_nonneg_float, default=None, metavar="M_PER_SQRT_S",
                    help="how fast the object may change: standard deviation of its random change per sqrt(second), "
                         f"metres [default: {STATIC_PROCESS_NOISE:g} with --memory sticky (a static object), the "
                         "sensor sigma with rest or a blend (a deforming object)]")
-    p.add_argument("--relax-time", type=_pos, default=d.relax_time, metavar="SECONDS",
+    p.add_argument("--relax-time", type=_positive_float, default=d.relax_time, metavar="SECONDS",
                    help="time constant of the relaxation to the rest shape in rest/blend mode; with frames 1 s apart "
                         f"50 empty frames relax the smoothest deformation by exp(-50/T) [default: {d.relax_time:g} s]")
     p.add_argument("--iterations", type=int, default=d.iterations,
@@ -66,24 +67,6 @@ def add_fuse_parser(sub, add_model_options) -> None:
     p.add_argument("--variance", choices=("auto", "exact", "probe", "off"), default="auto",
                    help="posterior variance method for the outputs [default: auto]")
     p.set_defaults(func=run_fuse)
-
-
-def _memory_arg(text):
-    from .cli import _memory
-
-    return _memory(text)
-
-
-def _nonneg(text):
-    from .cli import _nonneg_float
-
-    return _nonneg_float(text)
-
-
-def _pos(text):
-    from .cli import _positive_float
-
-    return _positive_float(text)
 
 
 def frame_points(frame):
@@ -221,7 +204,6 @@ def run_fuse(args) -> int:
                 sigma = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else default_sigma)
                 st = fuser.step(P, sigma, fr.time, index=i)
                 row = dict(st.__dict__)
-                row.pop("extra", None)
                 row["n_dropped_nonfinite"] = nd
                 rows.append(row)
                 if args.save_frames:
@@ -252,6 +234,7 @@ def run_fuse(args) -> int:
 
 
 def add_sample_parser(sub) -> None:
+    from .cli import _resolution
     p = sub.add_parser(
         "sample", help="draw random surfaces from the prior or the posterior of a fit",
         description="Fit (or take) a surface and write random surfaces from the Gibbs prior (eq. 18) or the "
@@ -260,7 +243,7 @@ def add_sample_parser(sub) -> None:
     p.add_argument("inputs", nargs="*", metavar="INPUT", help="point data for a posterior (as for fit)")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR")
     p.add_argument("--template", default="auto")
-    p.add_argument("--resolution", type=float, default=None)
+    p.add_argument("--resolution", type=_resolution, default=None)
     p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate")
     p.add_argument("--smoothing", type=float, default=None)
     p.add_argument("--sigma", type=float, default=None)

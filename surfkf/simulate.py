@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io.depth import Intrinsics as _Intrinsics
 from .errors import InputError
 from .shapes import TravellingBump, bump_sequence
 from .validate import as_faces, as_points, as_pose, as_positive, as_rng, as_vertices
@@ -68,28 +69,8 @@ OUTLIER_MODES = ("ray", "box")
 # cameras
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics: image size in pixels, focal lengths and principal point in pixels."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    def __post_init__(self):
-        for name in ("width", "height"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise InputError(f"{name}: expected a positive int, got {v!r}")
-        as_positive(self.fx, "fx")
-        as_positive(self.fy, "fy")
-        for name in ("cx", "cy"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
-                raise InputError(f"{name}: expected a finite number, got {v!r}")
+class Intrinsics(_Intrinsics):
+    """Pinhole intrinsics (the manifest's :class:`surfkf.io.Intrinsics`) plus simulation helpers."""
 
     @classmethod
     def from_fov(cls, width: int, height: int, fov_x_deg: float) -> "Intrinsics":
@@ -103,12 +84,7 @@ class Intrinsics:
     @property
     def K(self) -> np.ndarray:
         """Calibration matrix ``(3, 3) float64``."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def to_dict(self) -> dict:
-        """The manifest's ``"intrinsics"`` object."""
-        return {"width": int(self.width), "height": int(self.height), "fx": float(self.fx),
-                "fy": float(self.fy), "cx": float(self.cx), "cy": float(self.cy)}
+        return self.matrix()
 
     def pixel_rays(self) -> np.ndarray:
         """Sensor-frame ray of every pixel, ``(height * width, 3) float64`` with z = 1, row-major."""

@@ -143,9 +143,10 @@ class TriMesh:
 
     @cached_property
     def boundary_edge_count(self) -> int:
-        e = np.sort(np.concatenate([self.F[:, [0, 1]], self.F[:, [1, 2]], self.F[:, [2, 0]]]), axis=1)
-        _, counts = np.unique(e, axis=0, return_counts=True)
-        return int((counts == 1).sum())
+        """Edges used by exactly one triangle (0 for a closed surface)."""
+        from .metrics import boundary_edge_count
+
+        return int(boundary_edge_count(self.F))
 
     @property
     def is_closed(self) -> bool:

@@ -14,29 +14,14 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
-from .shapes import icosphere
+from .shapes import grid_patch, icosphere
 from .surface import TriMesh
 from .validate import as_points
 
-__all__ = ["make_template", "sphere_template", "plane_template", "icosphere", "grid_patch", "surrounds"]
+__all__ = ["make_template", "sphere_template", "plane_template", "icosphere", "surrounds"]
 
 #: Default data points per template vertex when the resolution follows the data.
 POINTS_PER_VERTEX = 8.0
-
-
-def grid_patch(nx: int, ny: int, origin, axis_u, axis_v) -> tuple[np.ndarray, np.ndarray]:
-    """A triangulated ``nx x ny`` grid ``origin + i * axis_u + j * axis_v`` (C order: j fastest).
-
-    Vertex ``k = i * ny + j``; every grid cell is split along its (i, j)-(i+1, j+1) diagonal.
-    """
-    if nx < 2 or ny < 2:
-        raise InputError(f"grid_patch: expected nx, ny >= 2, got {nx}, {ny}")
-    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    V = (np.asarray(origin, float)[None, :] + i.reshape(-1, 1) * np.asarray(axis_u, float)
-         + j.reshape(-1, 1) * np.asarray(axis_v, float))
-    k = (i[:-1, :-1] * ny + j[:-1, :-1]).ravel()
-    F = np.vstack([np.column_stack([k, k + ny, k + ny + 1]), np.column_stack([k, k + ny + 1, k + 1])])
-    return V, F.astype(np.int64)
 
 
 def surrounds(points, origins=None, *, bins: int = 12, coverage: float = 0.6) -> bool:
@@ -137,8 +122,9 @@ def plane_template(points, resolution=None, margin: float = 0.05) -> TriMesh:
         h = float(np.sqrt(ext[0] * ext[1] / max(target, 4)))
     nx = max(int(np.ceil(ext[0] / h)) + 1, 2)
     ny = max(int(np.ceil(ext[1] / h)) + 1, 2)
-    origin = c + lo[0] * u + lo[1] * v
-    V, F = grid_patch(nx, ny, origin, u * ext[0] / (nx - 1), v * ext[1] / (ny - 1))
+    # A flat patch in the (u, v) frame of the plane; its normal u x v is the plane's normal.
+    Q, F = grid_patch(nx, ny, size=(ext[0], ext[1]), center=(lo[0] + ext[0] / 2, lo[1] + ext[1] / 2, 0.0))
+    V = c + Q[:, :1] * u + Q[:, 1:2] * v
     return TriMesh(V, F)
 
 

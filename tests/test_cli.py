@@ -4,7 +4,6 @@ resume after SIGKILL, and the rest/sticky memory behaviours with default setting
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -94,7 +93,7 @@ def test_bad_input_fails_cleanly_and_keeps_outputs(tmp_path, case):
         needle = "manifest.json"
         if case == "nan_pose":
             man["frames"][0]["pose"] = [[1, 0, 0, float("nan")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
-            text = json.dumps(man).replace("NaN", "NaN")
+            text = json.dumps(man)  # Python's json writes (and reads) NaN
         elif case == "empty_frames":
             man = {"frames": []}
             text = json.dumps(man)

@@ -32,9 +32,9 @@ def test_closest_points_lie_on_surface_and_H_reproduces_them():
 
 def test_point_to_plane_ignores_tangential_displacement_spring_does_not():
     """A data point slid along a flat surface exerts no tangential force in the slippery limit."""
-    from surfkf.templates import grid_patch
+    from surfkf.shapes import grid_patch
 
-    V, F = grid_patch(11, 11, [0, 0, 0], [0.01, 0, 0], [0, 0.01, 0])
+    V, F = grid_patch(11, 11, size=0.1, center=(0.05, 0.05, 0.0))
     mesh = TriMesh(V, F)
     p = np.array([[0.05, 0.05, 0.002]])
     att = mesh.closest_points(p)

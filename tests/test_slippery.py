@@ -13,19 +13,21 @@ from surfkf.robust import ContaminatedGaussian
 from surfkf.slippery import auto_k, gaussian_triangle_moments, slippery_energy, slippery_terms
 from scipy.sparse.linalg import spsolve
 from surfkf.surface import Attachment, TriMesh
-from surfkf.templates import grid_patch, icosphere
+from surfkf.shapes import grid_patch
+from surfkf.templates import icosphere
 
 LOG_SQ2PI = 0.5 * np.log(2 * np.pi)
 
 
 def _flat(n=21, h=0.01):
-    V, F = grid_patch(n, n, [0, 0, 0], [h, 0, 0], [0, h, 0])
+    L = (n - 1) * h
+    V, F = grid_patch(n, n, size=L, center=(L / 2, L / 2, 0.0))
     return TriMesh(V, F)
 
 
 def _bent(n=7, h=0.01, R=0.05):
     """A grid patch bent onto a cylinder (normals vary across it)."""
-    V, F = grid_patch(n, n, [-(n - 1) * h / 2, -(n - 1) * h / 2, 0], [h, 0, 0], [0, h, 0])
+    V, F = grid_patch(n, n, size=(n - 1) * h)
     x = V[:, 0]
     V = np.column_stack([R * np.sin(x / R), V[:, 1], R * (1 - np.cos(x / R))])
     return TriMesh(V, F)
