@@ -77,8 +77,9 @@ def _resolution(text: str) -> float:
 
 def _add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--template", default="auto",
-                   help="auto (closed sphere for all-round data, plane patch for one-sided), sphere, plane, "
-                        "or a mesh file (vertex order kept) [default: auto]")
+                   help="auto (all-round data: the closed level set of an implicit fit to the oriented points; "
+                        "one-sided data: a plane patch), implicit, sphere, plane, or a mesh file (vertex order "
+                        "kept) [default: auto]")
     p.add_argument("--resolution", type=_resolution, default=None,
                    help="template vertex count (>= 1) or vertex spacing in metres (< 1) "
                         "[default: follows the data density, ~8 points per vertex]")
@@ -165,6 +166,23 @@ def _log(args, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
+def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
+    """``auto``/``implicit`` templates for fit: normals oriented per scan (toward its sensor)."""
+    import numpy as np
+
+    from .fit import isolated_points
+    from .normals import scan_normals
+    from .templates import make_template, template_kind
+
+    P = np.vstack(clouds)
+    kind = template_kind(kind, P, origins, True)
+    if kind != "implicit":
+        return kind
+    N = np.vstack(scan_normals(list(zip(clouds, frames))))
+    keep = ~isolated_points(P)  # stray returns would add blobs to the implicit field
+    return make_template("implicit", P[keep], resolution=resolution, normals=N[keep])
+
+
 def _cmd_fit(args) -> int:
     import numpy as np
 
@@ -176,7 +194,7 @@ def _cmd_fit(args) -> int:
     if not out.parent.exists():
         raise InputError(f"{out}: output folder {out.parent} does not exist")
     seq = load_sequence(args.inputs, default_sigma=args.sigma)
-    clouds, sigmas, origins = [], [], []
+    clouds, sigmas, origins, frames = [], [], [], []
     dropped = 0
     for fr in seq:
         Pw, nd = frame_points(fr)
@@ -184,6 +202,7 @@ def _cmd_fit(args) -> int:
         if Pw.shape[0] == 0:
             continue
         clouds.append(Pw)
+        frames.append(fr)
         s = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else 0.001)
         sigmas.append(np.full(Pw.shape[0], s))
         origins.append(fr.origin)
@@ -195,8 +214,11 @@ def _cmd_fit(args) -> int:
     s = np.concatenate(sigmas)
     _log(args, f"surfkf fit: {P.shape[0]} points from {len(clouds)} scan(s)")
     t0 = time.perf_counter()
+    template = args.template
+    if template in ("auto", "implicit"):
+        template = _implicit_or_auto_template(template, clouds, frames, np.array(origins), args.resolution)
     res = fit_surface(
-        P, s, args.template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
+        P, s, template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
         measurement=args.measurement or "spring", outliers=args.outliers, origins=np.array(origins),
         max_iterations=args.max_iterations,
         callback=None if args.quiet else (lambda i, m, st: _log(

@@ -87,20 +87,29 @@ def _settings_from_args(args):
     ).validate()
 
 
-def _preview(seq):
-    """Points of the first frames (subsampled) and sensor origins: to place and size the template."""
-    clouds, origins = [], []
+def _preview(seq, with_normals: bool = True):
+    """Points of the first frames (subsampled), sensor origins and outward normals (or None).
+
+    Places and sizes the template; the normals (each scan's oriented toward its sensor, see
+    :func:`surfkf.normals.scan_normals`) let ``auto`` build the implicit template.
+    """
+    from .normals import scan_normals
+
+    scans, origins = [], []
     for fr in seq[:PREVIEW_FRAMES]:
         P, _ = frame_points(fr)
         if P.shape[0]:
-            clouds.append(P)
+            scans.append((P, fr))
             origins.append(fr.origin)
-    if not clouds:
+    if not scans:
         raise InputError(f"none of the first {min(len(seq), PREVIEW_FRAMES)} frames has points: cannot place a template")
-    P = np.vstack(clouds)
+    P = np.vstack([p for p, _ in scans])
+    N = np.vstack(scan_normals(scans)) if with_normals and P.shape[0] >= 32 else None
     if P.shape[0] > PREVIEW_POINTS:
-        P = P[np.random.default_rng(0).choice(P.shape[0], PREVIEW_POINTS, replace=False)]
-    return P, np.array(origins)
+        keep = np.random.default_rng(0).choice(P.shape[0], PREVIEW_POINTS, replace=False)
+        P = P[keep]
+        N = None if N is None else N[keep]
+    return P, np.array(origins), N
 
 
 def _fingerprint(seq, settings, args) -> str:
@@ -131,7 +140,7 @@ def run_fuse(args) -> int:
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
     from .surface import TriMesh
-    from .templates import make_template
+    from .templates import make_template, template_kind
 
     settings = _settings_from_args(args)
     if args.checkpoint_every < 1:
@@ -147,6 +156,7 @@ def run_fuse(args) -> int:
     rows: list = []
     dropped_total = 0
     template_seconds = 0.0
+    template_kind_used = "checkpoint"
     t_start = time.perf_counter()
     if args.resume:
         if not ckpt.exists():
@@ -159,16 +169,25 @@ def run_fuse(args) -> int:
         fuser = Fuser(template, settings)
         fuser.load_state(arrays)
         rows = list(meta.get("frames", []))
+        template_kind_used = str(meta.get("template_kind", "checkpoint"))
         dropped_total = int(meta.get("n_dropped_nonfinite", 0))
         _log(args, f"surfkf fuse: resuming after frame {fuser.frames_done - 1} of {len(seq)}")
     else:
         outdir.mkdir(parents=True, exist_ok=True)
-        P0, origins = _preview(seq)
-        template = make_template(args.template, P0, resolution=args.resolution, origins=origins)
         t_tmpl = time.perf_counter()
-        if args.template in ("auto", "sphere", "plane"):
-            # A generated template is first fitted (robustly) to the first frames, so the filter
-            # starts near the data and its rest shape is the object as first seen.
+        P0, origins, N0 = _preview(seq, with_normals=args.template in ("auto", "implicit"))
+        if N0 is not None:
+            from .fit import isolated_points
+
+            keep = ~isolated_points(P0)  # stray returns would add blobs to the implicit field
+            P0, N0 = P0[keep], N0[keep]
+        kind = template_kind(args.template, P0, origins, N0 is not None)
+        template_kind_used = str(kind)
+        template = make_template(kind, P0, resolution=args.resolution, origins=origins, normals=N0)
+        if kind in ("sphere", "plane"):
+            # A generated sphere or plane is first fitted (robustly) to the first frames, so the
+            # filter starts near the data and its rest shape is the object as first seen.  The
+            # implicit template already passes through the data.
             s0 = args.sigma if args.sigma is not None else (seq[0].sigma or 0.001)
             template = fit_surface(P0, s0, template, prior=settings.prior, smoothing=settings.smoothing,
                                    outliers=settings.outliers, max_iterations=40).mesh
@@ -180,7 +199,8 @@ def run_fuse(args) -> int:
     def checkpoint():
         arrays = fuser.state_arrays()
         arrays.update(template_V=fuser.template.V, template_F=fuser.template.F)
-        save_checkpoint(ckpt, arrays, dict(fingerprint=fp, frames=rows, n_dropped_nonfinite=dropped_total))
+        save_checkpoint(ckpt, arrays, dict(fingerprint=fp, frames=rows, n_dropped_nonfinite=dropped_total,
+                                           template_kind=template_kind_used))
 
     def on_term(signum, _frame):
         raise _Terminate(signum)
@@ -225,7 +245,8 @@ def run_fuse(args) -> int:
     checkpoint()
     write_json(outdir / "report.json", dict(
         command="fuse", inputs=[str(x) for x in args.inputs], n_frames=len(seq),
-        n_vertices=fuser.template.n_vertices, template=str(args.template), settings=settings.to_dict(),
+        n_vertices=fuser.template.n_vertices, template=str(args.template), template_kind=template_kind_used,
+        settings=settings.to_dict(),
         prior_weight=fuser.lam, smoothing=fuser.smoothing, n_dropped_nonfinite=dropped_total,
         seconds=time.perf_counter() - t_start, template_seconds=template_seconds, frames=rows,
     ))

@@ -1,9 +1,13 @@
 """Templates: the initial surface an estimator deforms, sized and placed from the data.
 
 * ``sphere``: an icosphere around the data (closed objects seen from all round);
+* ``implicit``: the level set of a volumetric membrane fit to oriented points
+  (:mod:`surfkf.implicit`): closed, with the object's topology and rough shape (ears,
+  concavities) -- needs normals oriented toward the sensors;
 * ``plane``: a triangulated grid patch on the data's best-fit plane (one-sided data);
 * a mesh file or ``(V, F)``: used as given (vertex order kept);
-* ``auto``: ``sphere`` when the data surround their centroid, else ``plane``.
+* ``auto``: ``implicit`` (``sphere`` without normals) when the data surround their centroid,
+  else ``plane``.
 
 Resolution follows the data density unless set: about one vertex per ``points_per_vertex`` data
 points, clamped to a sensible range.
@@ -18,7 +22,8 @@ from .shapes import grid_patch, icosphere
 from .surface import TriMesh
 from .validate import as_points
 
-__all__ = ["make_template", "sphere_template", "plane_template", "icosphere", "surrounds"]
+__all__ = ["make_template", "sphere_template", "plane_template", "implicit_surface_template", "template_kind", "icosphere",
+           "surrounds"]
 
 #: Default data points per template vertex when the resolution follows the data.
 POINTS_PER_VERTEX = 8.0
@@ -128,14 +133,50 @@ def plane_template(points, resolution=None, margin: float = 0.05) -> TriMesh:
     return TriMesh(V, F)
 
 
-def make_template(kind, points, *, resolution=None, origins=None) -> TriMesh:
-    """Template by name (``'auto'``, ``'sphere'``, ``'plane'``), from a mesh file path, or ``(V, F)``."""
+def implicit_surface_template(points, normals, resolution=None) -> TriMesh:
+    """The closed level-set template of :mod:`surfkf.implicit` through oriented points.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        Unit normals oriented outward (toward the sensors).
+    resolution : int or float, optional
+        Target vertex count (>= 1) or target edge length in metres (< 1); default: the data
+        density (:data:`POINTS_PER_VERTEX`).
+    """
+    from .implicit import implicit_template
+
+    P = as_points(points, allow_empty=False)
+    target = _target_vertices(P.shape[0], resolution)
+    if target < 0:
+        return implicit_template(P, normals, edge_length=float(resolution))
+    return implicit_template(P, normals, target)
+
+
+def template_kind(kind, points, origins=None, have_normals: bool = False):
+    """What ``'auto'`` becomes for these data: ``'implicit'`` (``'sphere'`` without normals) for
+    all-round data, else ``'plane'``; any other ``kind`` is returned as given."""
+    if isinstance(kind, str) and kind == "auto":
+        return ("implicit" if have_normals else "sphere") if surrounds(points, origins) else "plane"
+    return kind
+
+
+def make_template(kind, points, *, resolution=None, origins=None, normals=None) -> TriMesh:
+    """Template by name (``'auto'``, ``'implicit'``, ``'sphere'``, ``'plane'``), a mesh path, or ``(V, F)``.
+
+    ``normals : (n, 3) float64`` (oriented toward the sensors) are needed by ``'implicit'``; with
+    ``'auto'`` they select ``'implicit'`` over ``'sphere'`` for all-round data.
+    """
     if isinstance(kind, TriMesh):
         return kind
     if isinstance(kind, tuple) and len(kind) == 2:
         return TriMesh(*kind)
-    if kind == "auto":
-        kind = "sphere" if surrounds(points, origins) else "plane"
+    kind = template_kind(kind, points, origins, normals is not None)
+    if kind == "implicit":
+        if normals is None:
+            raise InputError("template 'implicit' needs normals oriented toward the sensors")
+        return implicit_surface_template(points, normals, resolution)
     if kind == "sphere":
         return sphere_template(points, resolution)
     if kind == "plane":
@@ -145,4 +186,4 @@ def make_template(kind, points, *, resolution=None, origins=None) -> TriMesh:
 
         V, F = read_mesh(kind)
         return TriMesh(V, F)
-    raise InputError(f"template: expected 'auto', 'sphere', 'plane', a mesh path or (V, F), got {kind!r}")
+    raise InputError(f"template: expected 'auto', 'implicit', 'sphere', 'plane', a mesh path or (V, F), got {kind!r}")

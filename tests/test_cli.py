@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from surfkf.io import read_mesh, read_mesh_data
+from surfkf.metrics import is_closed
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "meshes" / "example" / "manifest.json"
@@ -47,8 +48,8 @@ def _sphere_cloud(path: Path, m=4000, seed=0):
 def test_fit_writes_mesh_with_variance(tmp_path):
     cloud = _sphere_cloud(tmp_path / "cloud.npy")
     out = tmp_path / "fit.ply"
-    run("fit", cloud, "-o", out, "--resolution", 642, "--sigma", 5e-4, "--quiet", "--report", tmp_path / "r.json",
-        check=0)
+    run("fit", cloud, "-o", out, "--template", "sphere", "--resolution", 642, "--sigma", 5e-4, "--quiet",
+        "--report", tmp_path / "r.json", check=0)
     md = read_mesh_data(out)
     assert md.V.shape == (642, 3) and md.F.shape == (1280, 3)
     var = md.vertex_properties["variance"]
@@ -65,7 +66,11 @@ def test_fuse_example_outputs(tmp_path):
     out = tmp_path / "run"
     run("fuse", EXAMPLE, "-o", out, "--resolution", 642, "--save-frames", "--quiet", check=0)
     md = read_mesh_data(out / "surface.ply")
-    assert md.V.shape[0] == 642 and "variance" in md.vertex_properties
+    # auto: all-round data -> the implicit level-set template, closed, about the asked size
+    assert 0.8 * 642 < md.V.shape[0] < 1.2 * 642 and "variance" in md.vertex_properties
+    assert is_closed(md.F)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["template_kind"] == "implicit"
     frames = sorted((out / "frames").iterdir())
     assert [f.name for f in frames] == [f"{i:06d}.ply" for i in range(10)]
     V0, F0 = read_mesh(frames[-1])

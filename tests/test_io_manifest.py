@@ -230,6 +230,9 @@ def test_conf_parsing_and_errors(tmp_path):
     seq = load_sequence([tmp_path / "a.conf"])
     # p_w = R(q)^T p + t: rotating x by -90 deg about z gives -y
     np.testing.assert_allclose(seq[0].load(), [[1, 1, 3]], atol=1e-12)
+    # Stanford scanners look along the scan frame's -z: toward the sensor is the pose's +z axis
+    assert seq[0].parallel_view
+    np.testing.assert_allclose(seq[0].toward_sensor(np.zeros((2, 3))), np.tile(seq[0].pose[:3, 2], (2, 1)))
     for text, exc, match in [("bmesh s.ply 1 2 3 0 0 0\n", FormatError, "7 numbers"),
                              ("bmesh s.ply 1 2 x 0 0 0 1\n", FormatError, "line 1"),
                              ("mesh s.ply 0 0 0 0 0 0 1\n", FormatError, "bmesh"),

@@ -26,7 +26,8 @@ deviation; a frame's own value beats ``sensor.sigma``, which beats ``default_sig
 
 Stanford ``.conf`` (Stanford 3D Scanning Repository): ``bmesh FILE tx ty tz qx qy qz qw``
 lines, quaternion scalar last, scan-to-world ``p_w = R(q)^T p + t`` (``camera`` lines are the
-viewer's camera and are ignored).
+viewer's camera and are ignored).  The scanner looks along each scan frame's -z axis
+(``Frame.parallel_view``; checked on the bunny: 97 % of the true normals have n_z > 0 in the scan frame).
 """
 
 from __future__ import annotations
@@ -87,6 +88,10 @@ class Frame:
         Camera model of depth frames (None for point frames).
     origin_note : str
         Where the frame was declared (manifest/conf path and frame number), for messages.
+    parallel_view : bool
+        The scanner looks along the sensor frame's -z axis from far away (Stanford ``.conf``
+        scans: Cyberware range images), so the direction toward the sensor is the pose's +z
+        axis for every point, not the direction to the pose translation.
     """
 
     index: int
@@ -98,6 +103,19 @@ class Frame:
     intrinsics: Intrinsics | None = None
     depth_scale: float | None = None
     origin_note: str = ""
+    parallel_view: bool = False
+
+    def toward_sensor(self, points) -> np.ndarray:
+        """Unit vectors ``(n, 3) float64`` from world-frame ``points`` toward the sensor.
+
+        Used to orient surface normals (a scan sees the side of the surface that faces it).
+        """
+        P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if self.parallel_view:
+            return np.broadcast_to(self.pose[:3, 2], P.shape).copy()
+        D = self.pose[:3, 3] - P
+        n = np.linalg.norm(D, axis=1, keepdims=True)
+        return D / np.where(n > 0, n, 1.0)
 
     @property
     def origin(self) -> np.ndarray:
@@ -285,6 +303,7 @@ class _Spec:
     where: str
     intrinsics: Intrinsics | None = None
     depth_scale: float | None = None
+    parallel_view: bool = False
 
 
 def load_sequence(inputs, *, default_sigma: float | None = None) -> Sequence:
@@ -333,7 +352,7 @@ def load_sequence(inputs, *, default_sigma: float | None = None) -> Sequence:
         elif suffix(p) == ".json":
             specs += _manifest_specs(p)
         elif suffix(p) == ".conf":
-            specs += [_Spec("points", s, T, None, None, f"{p}: scan {i} ({s.name})")
+            specs += [_Spec("points", s, T, None, None, f"{p}: scan {i} ({s.name})", parallel_view=True)
                       for i, (s, T) in enumerate(read_stanford_conf(p))]
         elif suffix(p) in POINT_EXTENSIONS:
             specs.append(_Spec("points", p, np.eye(4), None, None, str(p)))
@@ -356,7 +375,7 @@ def load_sequence(inputs, *, default_sigma: float | None = None) -> Sequence:
         pose = np.array(s.pose, dtype=np.float64)
         pose.setflags(write=False)  # frames are shared, immutable descriptions
         frames.append(Frame(i, t, pose, s.sigma if s.sigma is not None else dsig, s.kind, s.source,
-                            s.intrinsics, s.depth_scale, s.where))
+                            s.intrinsics, s.depth_scale, s.where, s.parallel_view))
     return Sequence(frames, [Path(x) for x in inputs])
 
 

@@ -1,0 +1,414 @@
+"""A closed template from oriented range points: a volumetric membrane model (p = 3) and its level set.
+
+A sphere cannot become a bunny by moving its vertices along its own normals: ears and
+concavities are not star-shaped.  This module builds a template with the object's topology and
+rough shape from the first frames, in the paper's own terms: a scalar field ``f`` on a regular
+3-D grid (Appendix A with parametric dimension p = 3) whose *gradient* is a membrane-regularised
+fit to the splatted point normals, screened by springs that put the data points on the level
+set (the "screened Poisson" energy, here as a sum of squares)::
+
+    E(f) = 1/2 h sum_e (Delta_e f - g_e)^2                    (membrane on grad f - V, eqs. 1, 8)
+         + 1/2 beta h sum_i (a_i / h^2) (f(p_i) - 1/2)^2      (springs at the data, eq. 10)
+         + 1/2 gamma h sum_{b in boundary} (f_b - 1)^2        (outside is outside)
+
+``Delta_e f`` is the forward difference of ``f`` along grid edge ``e`` (spacing ``h``) and
+``g_e = h V(m_e) . e`` the splatted normal field at the edge midpoint:
+``V(x) = sum_i a_i n_i phi_h(x - p_i)`` with ``a_i`` the surface area each point represents and
+``phi_h`` the trilinear hat kernel of unit integral.  Across a sampled surface the jumps ``g_e``
+add up to one, so ``f`` is a smoothed indicator of the *outside* (0 inside, 1 outside) when the
+normals point outward (toward the sensors).  Unseen parts (the base of a scanned object) are
+closed smoothly.  The minimiser solves ``(G^T G + beta W^T D_a W + gamma B) f = G^T g + ...``
+(``h G^T G`` is the grid membrane stiffness of :func:`surfkf.grid_energy.membrane_energy_grid`)
+with classical AMG.  The template is the level set ``f = iso`` (iso: the median of ``f`` at the
+data points) extracted by marching cubes (scikit-image, Lewiner's topology-consistent variant)
+on a grid sized for the wanted vertex count, then relaxed tangentially and projected back onto
+the level set so its triangles are well shaped (the cotangent and bi-Laplacian operators of
+:mod:`surfkf.mesh_energy` need that).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InputError
+from .validate import as_points, as_positive
+
+#: Taubin iterations applied to the level-set template (measured: bunny fused chamfer 0.077 mm
+#: without, 0.078 with 10; the noisier bundled example 0.138 without, 0.096 with 10).
+TEMPLATE_SMOOTHING = 10
+
+#: Marching-cubes vertices per h^2 of surface (measured on spheres: 1.49).
+MC_VERTICES_PER_CELL_AREA = 1.5
+#: Grid cells across the data: for the area estimate, by default, and at most.
+COARSE_CELLS, DEFAULT_CELLS, MAX_CELLS = 32, 80, 128
+
+__all__ = ["IndicatorField", "taubin_smooth", "edge_differences", "splat_normals", "indicator_field", "level_set_mesh",
+           "implicit_template", "point_areas"]
+
+
+@dataclass(frozen=True)
+class IndicatorField:
+    """A scalar field on a regular grid: node ``(i, j, k)`` sits at ``origin + h (i, j, k)``.
+
+    Attributes
+    ----------
+    values : (nx, ny, nz) float64
+    origin : (3,) float64
+    spacing : float
+    iso : float
+        The level set that passes through the data.
+    """
+
+    values: np.ndarray
+    origin: np.ndarray
+    spacing: float
+    iso: float
+
+    def __call__(self, X, order: int = 3) -> np.ndarray:
+        """Field values at points ``X : (m, 3)`` (cubic B-spline interpolation, nearest value outside)."""
+        from scipy.ndimage import map_coordinates
+
+        X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
+        c = ((X - self.origin) / self.spacing).T
+        coeffs = self._coeffs(order)
+        return map_coordinates(coeffs, c, order=order, mode="nearest", prefilter=False)
+
+    def gradient(self, X, order: int = 3) -> np.ndarray:
+        """Central-difference gradient ``(m, 3)`` of the interpolated field at ``X``."""
+        X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
+        d = 0.25 * self.spacing
+        G = np.empty_like(X)
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = d
+            G[:, k] = (self(X + e, order) - self(X - e, order)) / (2 * d)
+        return G
+
+    def _coeffs(self, order: int) -> np.ndarray:
+        cache = self.__dict__.setdefault("_cache", {})
+        if order not in cache:
+            from scipy.ndimage import spline_filter
+
+            cache[order] = self.values if order <= 1 else spline_filter(self.values, order=order, mode="nearest")
+        return cache[order]
+
+
+def edge_differences(shape) -> sp.csr_matrix:
+    """Forward differences along every grid edge: ``(Delta f)_e = f_j - f_i`` for edge ``e = (i, j)``.
+
+    Parameters
+    ----------
+    shape : (3,) int
+        Grid nodes per axis (C order: the last axis varies fastest).
+
+    Returns
+    -------
+    G : (n_edges, n_nodes) csr_matrix, float64
+        Rows: the x-edges, then the y-edges, then the z-edges, each block in C order over the
+        staggered grid (``shape`` with one fewer node along the edge's axis).  ``h G^T G`` is
+        the membrane stiffness ``K`` of eq. 8 on the grid (``E = 1/2 f^T K f``).
+    """
+    shape = tuple(int(s) for s in shape)
+    if len(shape) != 3 or min(shape) < 2:
+        raise InputError(f"shape: expected 3 axes of >= 2 nodes, got {shape}")
+    blocks = []
+    for k in range(3):
+        mats = [sp.identity(s, format="csr") for s in shape]
+        n = shape[k]
+        mats[k] = sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n), format="csr")
+        blocks.append(sp.kron(sp.kron(mats[0], mats[1]), mats[2], format="csr"))
+    return sp.vstack(blocks, format="csr")
+
+
+def _trilinear(shape, origin, h, P):
+    """Trilinear weights ``W : (m, prod(shape))`` of points ``P`` on a grid at ``origin + h * index``."""
+    from .grid_energy import grid_interpolation
+
+    return grid_interpolation(tuple(shape), P, spacing=h, origin=origin)
+
+
+def splat_normals(points, normals, areas, shape, origin, spacing) -> np.ndarray:
+    """The edge field ``g = h V(m_e) . e`` of oriented samples (module docstring).
+
+    Parameters
+    ----------
+    points : (m, 3) float64
+    normals : (m, 3) float64
+        Unit normals, oriented outward.
+    areas : (m,) float64
+        Surface area each sample represents (m^2).
+    shape : (3,) int
+    origin : (3,) float64
+    spacing : float
+
+    Returns
+    -------
+    g : (n_edges,) float64
+        In the row order of :func:`edge_differences`.
+    """
+    P = as_points(points)
+    N = np.asarray(normals, dtype=np.float64)
+    a = np.asarray(areas, dtype=np.float64)
+    h = float(spacing)
+    out = []
+    for k in range(3):
+        s = list(shape)
+        s[k] -= 1
+        o = np.array(origin, dtype=np.float64)
+        o[k] += 0.5 * h  # edge midpoints
+        W = _trilinear(s, o, h, P)
+        out.append(W.T @ (a * N[:, k]) / h**2)
+    return np.concatenate(out)
+
+
+def point_areas(points, k: int = 10) -> np.ndarray:
+    """Surface area per sample ``pi r_k^2 / k`` from the distance ``r_k`` to its k-th neighbour.
+
+    Clipped to [1/4, 4] x the median so a sparse outlier does not weigh like a patch.
+    """
+    from scipy.spatial import cKDTree
+
+    P = as_points(points)
+    if P.shape[0] <= k:
+        raise InputError(f"points: need more than {k} points to estimate their spacing, got {P.shape[0]}")
+    r = cKDTree(P).query(P, k=k + 1)[0][:, -1]
+    a = np.pi * r**2 / k
+    med = np.median(a)
+    return np.clip(a, 0.25 * med, 4.0 * med)
+
+
+def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS, margin: int = 6,
+                    screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-7) -> IndicatorField:
+    """Minimise the module's energy ``E(f)`` for oriented samples.
+
+    Parameters
+    ----------
+    points : (m, 3) float64
+    normals : (m, 3) float64
+        Unit normals oriented outward (rows of zeros are ignored).
+    spacing : float, optional
+        Grid spacing ``h`` in metres.  Default: the data's largest extent / ``cells``, but at
+        least twice the median point spacing (every cell near the surface must hold samples).
+    cells : int
+        Grid cells across the largest extent when ``spacing`` is not given.
+    margin : int
+        Empty cells around the data's bounding box.
+    screening : float
+        ``beta``: weight of the springs holding the level set to the data.
+    boundary : float
+        ``gamma``: weight pulling the grid's outer faces to "outside" (1).
+    rtol : float
+        Relative residual of the multigrid solve.
+
+    Returns
+    -------
+    IndicatorField
+    """
+    from .solve import MapSolver
+
+    P = as_points(points, allow_empty=False)
+    N = np.asarray(normals, dtype=np.float64)
+    if N.shape != P.shape:
+        raise InputError(f"normals: expected shape {P.shape}, got {N.shape}")
+    ok = np.isfinite(N).all(axis=1) & (np.linalg.norm(N, axis=1) > 0.5)
+    P, N = P[ok], N[ok]
+    if P.shape[0] < 16:
+        raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
+    a = point_areas(P)
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    if spacing is None:
+        h = max(float((hi - lo).max()) / int(cells), 2.0 * float(np.sqrt(np.median(a))))
+    else:
+        h = as_positive(spacing, "spacing")
+    origin = lo - margin * h
+    shape = tuple(int(s) for s in np.ceil((hi - lo) / h).astype(int) + 2 * margin + 1)
+    n = int(np.prod(shape))
+    G = edge_differences(shape)
+    g = splat_normals(P, N, a, shape, origin, h)
+    W = _trilinear(shape, origin, h, P)
+    wa = screening * a / h**2
+    # Boundary nodes: the outer faces of the grid.
+    idx = np.indices(shape).reshape(3, -1)
+    on_b = np.zeros(n, bool)
+    for k in range(3):
+        on_b |= (idx[k] == 0) | (idx[k] == shape[k] - 1)
+    bw = boundary * on_b.astype(float)
+    A = (G.T @ G + W.T @ sp.diags(wa) @ W + sp.diags(bw)).tocsr()
+    b = G.T @ g + W.T @ (wa * 0.5) + bw
+    x0 = np.ones(n)
+    f, _ = MapSolver(A, method="rs", rtol=rtol, maxiter=300).solve(b, x0=x0)
+    values = f.reshape(shape)
+    field = IndicatorField(values, origin, h, 0.5)
+    iso = float(np.median(field(P)))
+    return IndicatorField(values, origin, h, iso)
+
+
+def _largest_component(V, F):
+    from scipy.sparse.csgraph import connected_components
+
+    nv = V.shape[0]
+    rows = np.repeat(np.arange(F.shape[0]), 3)
+    inc = sp.csr_matrix((np.ones(rows.size), (rows, F.ravel())), shape=(F.shape[0], nv))
+    adj = inc.T @ inc
+    _, lab = connected_components(adj, directed=False)
+    face_lab = lab[F[:, 0]]
+    big = np.bincount(face_lab).argmax()
+    F = F[face_lab == big]
+    used = np.unique(F)
+    remap = -np.ones(nv, np.int64)
+    remap[used] = np.arange(used.size)
+    return V[used], remap[F]
+
+
+def _adjacency(F, nv):
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    Adj = sp.csr_matrix((np.ones(2 * e.shape[0]), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(nv, nv))
+    Adj.data[:] = 1.0
+    return Adj, np.asarray(Adj.sum(axis=1)).ravel()
+
+
+def taubin_smooth(V, F, iterations: int = 10, lam: float = 0.5, mu: float = -0.53) -> np.ndarray:
+    """Taubin's lambda|mu low-pass filter of a mesh's vertices (uniform umbrella weights).
+
+    Each iteration moves every vertex by ``lam`` then by ``mu`` times the vector to its
+    neighbours' mean; with ``mu < -lam`` the pair passes low frequencies without shrinking the
+    shape (Taubin 1995) and damps the roughness at the scale of a few edges.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    (n, 3) float64
+        New vertices (``V`` is not modified).
+    """
+    V = np.array(V, dtype=np.float64)
+    Adj, deg = _adjacency(np.asarray(F), V.shape[0])
+    deg = np.maximum(deg, 1.0)[:, None]
+    for _ in range(int(iterations)):
+        for f in (lam, mu):
+            V += f * ((Adj @ V) / deg - V)
+    return V
+
+
+def _relax(V, F, field: IndicatorField, iterations: int) -> np.ndarray:
+    """Tangential Laplacian relaxation, each step followed by a Newton projection onto the level set."""
+    Adj, deg = _adjacency(F, V.shape[0])
+    V = V.copy()
+    for it in range(iterations + 1):
+        # Newton steps onto f = iso along the field's gradient.
+        for _ in range(2):
+            gv = field.gradient(V)
+            g2 = np.einsum("ij,ij->i", gv, gv)
+            step = (field(V) - field.iso) / np.where(g2 > 0, g2, np.inf)
+            step = np.clip(step, -field.spacing / np.sqrt(np.maximum(g2, 1e-300)), field.spacing / np.sqrt(np.maximum(g2, 1e-300)))
+            V -= step[:, None] * gv
+        if it == iterations:
+            break
+        n = field.gradient(V)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        d = (Adj @ V) / deg[:, None] - V
+        d -= np.einsum("ij,ij->i", d, n)[:, None] * n
+        V += 0.5 * d
+    return V
+
+
+def level_set_mesh(field: IndicatorField, target_vertices: int | None = None, *, relax: int = 8):
+    """Closed triangle mesh of the level set ``f = field.iso``, outward oriented.
+
+    Parameters
+    ----------
+    field : IndicatorField
+    target_vertices : int, optional
+        Wanted vertex count (about): the field is resampled (cubic) on a grid of matching
+        spacing before marching cubes.  Default: the field's own grid.
+    relax : int
+        Tangential relaxation steps (each followed by a projection onto the level set).
+
+    Returns
+    -------
+    V : (n, 3) float64
+    F : (m, 3) int64
+        The largest connected piece (small blobs from stray data are dropped).
+    """
+    from skimage.measure import marching_cubes
+
+    vol, h, origin = field.values, field.spacing, field.origin
+    if target_vertices is not None:
+        V0, F0, *_ = marching_cubes(vol, field.iso, spacing=(h, h, h))
+        scale = np.sqrt(max(V0.shape[0], 1) / max(int(target_vertices), 4))
+        # Sampled coarser than its own grid, the indicator's step (about h wide) aliases; the
+        # projection in the relaxation puts the vertices back on the fine level set.
+        if abs(scale - 1.0) > 0.05:
+            h2 = h * scale
+            axes = [origin[k] + h2 * np.arange(int(np.floor((vol.shape[k] - 1) * h / h2)) + 1) for k in range(3)]
+            X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            vol = field(X).reshape(tuple(a.size for a in axes))
+            h = h2
+    # Keep level values off the grid nodes: an exact hit gives coincident vertices.
+    vol = np.where(vol == field.iso, field.iso + 1e-9, vol)
+    V, F, *_ = marching_cubes(vol, field.iso, spacing=(h, h, h), allow_degenerate=False)
+    V = V.astype(np.float64) + origin
+    F = F.astype(np.int64)
+    if F.shape[0] == 0:
+        raise InputError("implicit template: the level set is empty (are the normals oriented?)")
+    V, F = _largest_component(V, F)
+    # Outward: positive enclosed volume.
+    vol6 = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum()
+    if vol6 < 0:
+        F = F[:, ::-1].copy()
+    if relax:
+        V = _relax(V, F, field, int(relax))
+    return V, F
+
+
+def implicit_template(points, normals, target_vertices: int | None = None, *, edge_length: float | None = None,
+                      smooth: int = TEMPLATE_SMOOTHING, **options):
+    """Closed, outward-oriented template ``TriMesh`` through oriented points.
+
+    Parameters
+    ----------
+    points : (m, 3) float64
+    normals : (m, 3) float64
+        Unit normals oriented outward (toward the sensors).
+    target_vertices : int, optional
+        About how many vertices (default: the field's own grid).
+    edge_length : float, optional
+        Wanted mean edge length in metres instead of a vertex count.
+    smooth : int
+        Taubin iterations (:func:`taubin_smooth`).  A template is a rest shape, and the
+        estimators' priors act on the displacement from it, so roughness left in the template
+        (the level set follows the noisy points at the grid scale) would be kept instead of
+        averaged away by the data.
+    **options
+        Passed to :func:`indicator_field`.
+    """
+    from .surface import TriMesh
+
+    P = as_points(points, allow_empty=False)
+    if edge_length is not None or target_vertices is not None:
+        # Size the grid for the wanted mesh: marching cubes gives about MC_VERTICES_PER_CELL_AREA
+        # vertices per h^2 of surface, and the surface area comes from a coarse first solve.
+        coarse = indicator_field(P, normals, cells=COARSE_CELLS)
+        V, F = level_set_mesh(coarse, None, relax=0)
+        area = TriMesh(V, F).face_areas.sum()
+        if edge_length is not None:
+            # An equilateral mesh of area A and edge e has about 2 A / (sqrt(3) e^2) vertices.
+            target_vertices = max(int(2.0 * area / (np.sqrt(3.0) * as_positive(edge_length, "edge_length") ** 2)), 12)
+        extent = float(np.ptp(P, axis=0).max())
+        h = np.sqrt(MC_VERTICES_PER_CELL_AREA * area / max(int(target_vertices), 12))
+        # At least DEFAULT_CELLS across (shape fidelity), finer for fine meshes, never finer
+        # than twice the point spacing (every cell near the surface must hold samples).
+        h = min(h, extent / DEFAULT_CELLS)
+        h = max(h, extent / MAX_CELLS, 2.0 * float(np.sqrt(np.median(point_areas(P)))))
+        options.setdefault("spacing", float(h))
+    field = indicator_field(P, normals, **options)
+    V, F = level_set_mesh(field, target_vertices)
+    if smooth:
+        V = taubin_smooth(V, F, int(smooth))
+    return TriMesh(V, F)

@@ -1,0 +1,136 @@
+"""Surface normals of range data: local plane fits, oriented toward the sensor that saw them.
+
+A range scan sees the side of a surface that faces its sensor, so a point's normal is oriented
+to have a positive component toward that sensor.  Without sensor positions the orientation is
+propagated over a tangent-plane graph (open3d) and turned outward by majority.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+from .validate import as_points
+
+__all__ = ["estimate_normals", "orient_toward", "oriented_normals", "scan_normals"]
+
+
+def estimate_normals(points, k: int = 20) -> np.ndarray:
+    """Unit normals of the least-squares plane through each point's ``k`` nearest neighbours.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    k : int
+        Neighbours per plane fit (>= 3).
+
+    Returns
+    -------
+    N : (n, 3) float64
+        Unit normals, sign arbitrary (see :func:`orient_toward`).
+    """
+    import open3d as o3d
+
+    P = as_points(points)
+    if int(k) < 3:
+        raise InputError(f"k: expected >= 3 neighbours, got {k}")
+    if P.shape[0] == 0:
+        return np.zeros((0, 3))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(int(min(k, max(P.shape[0] - 1, 3)))))
+    N = np.asarray(pc.normals).copy()
+    bad = ~np.isfinite(N).all(axis=1) | (np.linalg.norm(N, axis=1) < 0.5)
+    N[bad] = 0.0
+    return N
+
+
+def orient_toward(normals, toward) -> np.ndarray:
+    """Flip each normal that points away from ``toward`` (a new array).
+
+    Parameters
+    ----------
+    normals : (n, 3) float64
+    toward : (n, 3) or (3,) float64
+        Direction from each point toward its sensor.
+    """
+    N = np.asarray(normals, dtype=np.float64)
+    D = np.broadcast_to(np.asarray(toward, dtype=np.float64), N.shape)
+    s = np.where(np.einsum("ij,ij->i", N, D) < 0, -1.0, 1.0)
+    return N * s[:, None]
+
+
+def oriented_normals(points, toward=None, *, k: int = 20) -> np.ndarray:
+    """Normals oriented toward the sensors (``toward``), or outward when those are unknown.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+    toward : (n, 3) float64, optional
+        Direction from each point toward the sensor that measured it.  When omitted, the
+        orientation is made consistent over a tangent-plane graph (open3d) and then outward
+        from the centroid by majority -- slower, and unreliable across thin parts.
+    k : int
+        Neighbours per plane fit.
+
+    Returns
+    -------
+    N : (n, 3) float64
+        Unit normals (zero rows where no plane could be fitted).
+    """
+    P = as_points(points)
+    N = estimate_normals(P, k)
+    if toward is not None:
+        T = np.asarray(toward, dtype=np.float64)
+        if T.shape != P.shape:
+            raise InputError(f"toward: expected shape {P.shape}, got {T.shape}")
+        return orient_toward(N, T)
+    if P.shape[0] < 4:
+        return N
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    pc.normals = o3d.utility.Vector3dVector(N)
+    pc.orient_normals_consistent_tangent_plane(int(min(k, P.shape[0] - 1)))
+    N = np.asarray(pc.normals).copy()
+    if np.einsum("ij,ij->i", N, P - P.mean(axis=0)).sum() < 0:
+        N = -N
+    return N
+
+
+def scan_normals(scans, *, k: int = 20) -> list:
+    """Outward normals of several scans, each oriented toward the sensor that measured it.
+
+    Parameters
+    ----------
+    scans : sequence of (points, frame)
+        World-frame points ``(n_i, 3) float64`` and the :class:`surfkf.io.Frame` they came from
+        (its ``toward_sensor``).  A frame whose sensor origin lies inside the data's bounding box
+        (e.g. points already in world coordinates with an identity pose) tells nothing about
+        where its sensor was.
+
+    Returns
+    -------
+    list of (n_i, 3) float64
+        Per-scan normals.  When any scan's sensor is unknown, all normals are oriented
+        consistently over a tangent-plane graph instead (:func:`oriented_normals`).
+    """
+    scans = [(as_points(P), fr) for P, fr in scans]
+    if not scans:
+        return []
+    allP = np.vstack([P for P, _ in scans])
+    lo, hi = allP.min(axis=0), allP.max(axis=0)
+    known = []
+    for P, fr in scans:
+        if getattr(fr, "parallel_view", False):
+            known.append(True)
+        else:
+            o = np.asarray(fr.origin, float)
+            known.append(not bool(np.all((o >= lo) & (o <= hi))))
+    if all(known):
+        return [oriented_normals(P, fr.toward_sensor(P), k=k) for P, fr in scans]
+    N = oriented_normals(allP, None, k=k)
+    out, i = [], 0
+    for P, _ in scans:
+        out.append(N[i:i + P.shape[0]])
+        i += P.shape[0]
+    return out

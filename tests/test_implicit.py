@@ -1,0 +1,130 @@
+"""The implicit (level-set) template: its operators, its field and its mesh, against exact geometry."""
+
+import numpy as np
+import pytest
+
+from surfkf.errors import InputError
+from surfkf.grid_energy import membrane_energy_grid
+from surfkf.implicit import (edge_differences, implicit_template, indicator_field, level_set_mesh, point_areas,
+                             splat_normals, taubin_smooth)
+from surfkf.metrics import is_closed
+from surfkf.shapes import icosphere
+
+
+def _sphere_samples(n, R, c, rng, noise=0.0):
+    X = rng.normal(size=(n, 3))
+    N = X / np.linalg.norm(X, axis=1, keepdims=True)
+    P = c + R * N + noise * rng.normal(size=(n, 1)) * N
+    return P, N
+
+
+def test_edge_differences_is_the_membrane_square_root():
+    shape, h = (4, 5, 6), 0.3
+    G = edge_differences(shape)
+    K = membrane_energy_grid(shape, spacing=h)
+    assert abs(h * (G.T @ G) - K).max() < 1e-12
+    assert np.allclose(G @ np.ones(G.shape[1]), 0.0)  # constants are free
+    # a linear field has the same difference along every edge of an axis
+    idx = np.indices(shape).reshape(3, -1).T
+    d = G @ (idx @ np.array([1.0, 2.0, 3.0]))
+    ne = [(shape[0] - 1) * shape[1] * shape[2], shape[0] * (shape[1] - 1) * shape[2]]
+    assert np.allclose(d[:ne[0]], 1.0) and np.allclose(d[ne[0]:ne[0] + ne[1]], 2.0) and np.allclose(d[ne[0] + ne[1]:], 3.0)
+
+
+def test_splatted_normals_of_a_plane_jump_by_one_across_it():
+    # Samples of the plane z = 0.37 with area weights: along every z-line of edges, the jumps
+    # g sum to the indicator's unit step (module docstring), and x/y edges get nothing.
+    rng = np.random.default_rng(0)
+    h, shape, origin = 0.1, (8, 8, 8), np.zeros(3)
+    n = 40000
+    P = np.column_stack([rng.uniform(0.2, 0.5, n), rng.uniform(0.2, 0.5, n), np.full(n, 0.37)])
+    N = np.tile([0.0, 0.0, 1.0], (n, 1))
+    a = np.full(n, 0.3 * 0.3 / n)
+    g = splat_normals(P, N, a, shape, origin, h)
+    nx = 7 * 8 * 8
+    gz = g[2 * nx:].reshape(8, 8, 7)
+    assert np.allclose(g[:2 * nx], 0.0)
+    column = gz.sum(axis=2)
+    inner = column[3:5, 3:5]  # columns whose support lies inside the sampled square
+    assert np.allclose(inner, 1.0, atol=0.03)
+    assert abs(gz.sum() * h * h - 0.3 * 0.3) < 1e-9  # total flux = sampled area
+
+
+def test_point_areas_of_a_uniform_sample():
+    rng = np.random.default_rng(1)
+    n = 20000
+    P = np.column_stack([rng.uniform(0, 1, n), rng.uniform(0, 1, n), np.zeros(n)])
+    a = point_areas(P)
+    assert 0.6 / n < np.median(a) < 1.6 / n  # about 1/n of the unit square each
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_indicator_level_set_of_a_sphere(noise):
+    rng = np.random.default_rng(2)
+    R, c = 0.1, np.array([0.01, -0.02, 0.03])
+    P, N = _sphere_samples(30000, R, c, rng, noise)
+    field = indicator_field(P, N, cells=48)
+    # outside indicator: low inside, high outside, the level set through the data
+    assert field(c[None])[0] < field.iso < field(c[None] + [2.0 * R, 0, 0])[0]
+    V, F = level_set_mesh(field)
+    r = np.linalg.norm(V - c, axis=1)
+    assert is_closed(F)
+    assert np.abs(r - R).max() < 0.5 * field.spacing
+    assert abs(np.mean(r) - R) < 0.1 * field.spacing
+    # outward orientation: positive enclosed volume close to the sphere's
+    vol = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6
+    assert abs(vol / (4 / 3 * np.pi * R**3) - 1) < 0.03
+    # well-shaped triangles (the mesh operators need them)
+    e = [np.linalg.norm(V[F[:, i]] - V[F[:, (i + 1) % 3]], axis=1) for i in range(3)]
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    q = 4 * np.sqrt(3) * area / (e[0] ** 2 + e[1] ** 2 + e[2] ** 2)
+    assert q.min() > 0.2 and np.median(q) > 0.85
+
+
+def test_level_set_error_falls_with_the_grid_spacing():
+    rng = np.random.default_rng(3)
+    R = 0.1
+    P, N = _sphere_samples(60000, R, np.zeros(3), rng)
+    errs = []
+    for cells in (16, 32):
+        field = indicator_field(P, N, cells=cells)
+        V, _ = level_set_mesh(field, 2000)
+        errs.append(np.sqrt(np.mean((np.linalg.norm(V, axis=1) - R) ** 2)))
+    assert errs[1] < 0.6 * errs[0]  # first order in h (measured ratio 0.46)
+
+
+def test_inverted_normals_do_not_give_the_object():
+    rng = np.random.default_rng(4)
+    P, N = _sphere_samples(20000, 0.1, np.zeros(3), rng)
+    field = indicator_field(P, -N, cells=32)
+    assert field(np.zeros((1, 3)))[0] > field.iso  # the centre now reads as "outside"
+
+
+def test_taubin_smoothing_keeps_the_shape_and_damps_roughness():
+    rng = np.random.default_rng(5)
+    V, F = icosphere(4, 1.0)
+    noisy = V * (1 + 0.01 * rng.normal(size=(V.shape[0], 1)))
+    S = taubin_smooth(noisy, F, 10)
+    r = np.linalg.norm(S, axis=1)
+    assert np.std(r) < 0.5 * 0.01  # roughness damped (measured 0.37x: white noise has smooth parts too)
+    assert abs(np.mean(r) - 1.0) < 0.003  # no shrinking (plain Laplacian smoothing shrinks ~2 %)
+    assert np.array_equal(noisy, V * (1 + 0.0) + (noisy - V))  # input untouched
+    assert np.allclose(taubin_smooth(V, F, 0), V)
+
+
+def test_implicit_template_on_a_sphere_scan_and_bad_input():
+    rng = np.random.default_rng(6)
+    P, N = _sphere_samples(20000, 0.1, np.zeros(3), rng, 0.001)
+    for target in (1500, 8000):
+        T = implicit_template(P, N, target)
+        assert is_closed(T.F) and abs(np.mean(np.linalg.norm(T.V, axis=1)) - 0.1) < 1e-3
+        assert 0.75 * target < T.n_vertices < 1.25 * target
+    # finer than the grid allows (point spacing bound): resampled finer, still the sphere
+    T = implicit_template(P[:3000], N[:3000], 20000)
+    assert 0.75 * 20000 < T.n_vertices < 1.25 * 20000 and abs(np.mean(np.linalg.norm(T.V, axis=1)) - 0.1) < 2e-3
+    T2 = implicit_template(P, N, edge_length=0.01)
+    assert 0.008 < T2.mean_edge_length < 0.0125
+    with pytest.raises(InputError, match="normals"):
+        indicator_field(P, N[:10])
+    with pytest.raises(InputError, match="at least 16"):
+        indicator_field(P[:5], N[:5])

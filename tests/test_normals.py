@@ -1,0 +1,56 @@
+"""Normals of range data: plane fits and their orientation toward the sensors."""
+
+import numpy as np
+import pytest
+
+from surfkf.errors import InputError
+from surfkf.io.manifest import Frame
+from surfkf.normals import estimate_normals, orient_toward, oriented_normals, scan_normals
+
+
+def _frame(origin, parallel=False):
+    pose = np.eye(4)
+    pose[:3, 3] = origin
+    return Frame(0, 0.0, pose, 0.001, "points", None, parallel_view=parallel)
+
+
+def _sphere(n, rng, R=0.1):
+    X = rng.normal(size=(n, 3))
+    X /= np.linalg.norm(X, axis=1, keepdims=True)
+    return R * X, X
+
+
+def test_plane_normals_and_orientation():
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(size=500), rng.uniform(size=500), 0.3 + 1e-4 * rng.normal(size=500)])
+    N = estimate_normals(P)
+    assert np.all(np.abs(N[:, 2]) > 0.99)
+    up = orient_toward(N, [0, 0, 1])
+    assert np.all(up[:, 2] > 0.99) and np.all(orient_toward(N, [0, 0, -1])[:, 2] < -0.99)
+    with pytest.raises(InputError, match="neighbours"):
+        estimate_normals(P, k=2)
+
+
+def test_sphere_normals_toward_outside_sensors_are_outward():
+    rng = np.random.default_rng(1)
+    P, X = _sphere(4000, rng)
+    sensors = 3.0 * X  # each point seen from outside, along its radius
+    N = oriented_normals(P, sensors - P)
+    assert np.median(np.einsum("ij,ij->i", N, X)) > 0.99 and np.all(np.einsum("ij,ij->i", N, X) > 0)
+
+
+def test_scan_normals_with_and_without_known_sensors():
+    rng = np.random.default_rng(2)
+    P, X = _sphere(6000, rng)
+    front, back = X[:, 0] > 0.15, X[:, 0] < -0.15  # what sensors at x = +-1 see of a 0.1 m sphere
+    scans = [(P[front], _frame([1.0, 0, 0])), (P[back], _frame([-1.0, 0, 0]))]
+    N = scan_normals(scans)
+    assert all(np.all(np.einsum("ij,ij->i", n, X[m]) > 0) for n, m in zip(N, (front, back)))
+    # parallel view: every point's sensor direction is the pose's +z
+    par = [(P[X[:, 2] > 0.3], _frame([0, 0, 0], parallel=True))]
+    assert np.all(scan_normals(par)[0][:, 2] > 0)
+    # a sensor origin inside the data (world-frame points, identity pose): tangent-plane
+    # propagation, made outward -- still outward on a sphere
+    N = scan_normals([(P, _frame([0.0, 0, 0]))])[0]
+    assert np.mean(np.einsum("ij,ij->i", N, X) > 0) > 0.99
+    assert scan_normals([]) == []
