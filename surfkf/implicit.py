@@ -404,7 +404,7 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
         h = np.sqrt(MC_VERTICES_PER_CELL_AREA * area / max(int(target_vertices), 12))
         # At least DEFAULT_CELLS across (shape fidelity), finer for fine meshes, never finer
         # than twice the point spacing (every cell near the surface must hold samples).
-        h = min(h, extent / DEFAULT_CELLS)
+        h = min(h, extent / options.pop("cells", DEFAULT_CELLS))
         h = max(h, extent / MAX_CELLS, 2.0 * float(np.sqrt(np.median(point_areas(P)))))
         options.setdefault("spacing", float(h))
     field = indicator_field(P, normals, **options)

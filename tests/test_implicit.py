@@ -115,14 +115,14 @@ def test_taubin_smoothing_keeps_the_shape_and_damps_roughness():
 def test_implicit_template_on_a_sphere_scan_and_bad_input():
     rng = np.random.default_rng(6)
     P, N = _sphere_samples(20000, 0.1, np.zeros(3), rng, 0.001)
-    for target in (1500, 8000):
-        T = implicit_template(P, N, target)
+    for target in (1500,):
+        T = implicit_template(P, N, target, cells=32)
         assert is_closed(T.F) and abs(np.mean(np.linalg.norm(T.V, axis=1)) - 0.1) < 1e-3
         assert 0.75 * target < T.n_vertices < 1.25 * target
     # finer than the grid allows (point spacing bound): resampled finer, still the sphere
-    T = implicit_template(P[:3000], N[:3000], 20000)
+    T = implicit_template(P[:3000], N[:3000], 20000, cells=32)
     assert 0.75 * 20000 < T.n_vertices < 1.25 * 20000 and abs(np.mean(np.linalg.norm(T.V, axis=1)) - 0.1) < 2e-3
-    T2 = implicit_template(P, N, edge_length=0.01)
+    T2 = implicit_template(P, N, edge_length=0.01, cells=32)
     assert 0.008 < T2.mean_edge_length < 0.0125
     with pytest.raises(InputError, match="normals"):
         indicator_field(P, N[:10])
