@@ -106,7 +106,8 @@ def scan_normals(scans, *, k: int = 20) -> list:
         World-frame points ``(n_i, 3) float64`` and the :class:`surfkf.io.Frame` they came from
         (its ``toward_sensor``).  A frame whose sensor origin lies inside the data's bounding box
         (e.g. points already in world coordinates with an identity pose) tells nothing about
-        where its sensor was.
+        where its sensor was.  Parallel-view frames (Stanford ``.conf``) whose assumed view
+        direction would make the normals point inward overall are flipped.
 
     Returns
     -------
@@ -127,7 +128,15 @@ def scan_normals(scans, *, k: int = 20) -> list:
             o = np.asarray(fr.origin, float)
             known.append(not bool(np.all((o >= lo) & (o <= hi))))
     if all(known):
-        return [oriented_normals(P, fr.toward_sensor(P), k=k) for P, fr in scans]
+        out = [oriented_normals(P, fr.toward_sensor(P), k=k) for P, fr in scans]
+        if any(getattr(fr, "parallel_view", False) for _, fr in scans):
+            # A parallel-view convention (sensor along +z of the scan frame) is an assumption
+            # about the file format: if it makes the normals point inward overall, the scanner
+            # looked the other way -- flip (outward majority about the centroid).
+            c = allP.mean(axis=0)
+            if sum(float(np.einsum("ij,ij->i", N, P - c).sum()) for N, (P, _) in zip(out, scans)) < 0:
+                out = [-N for N in out]
+        return out
     N = oriented_normals(allP, None, k=k)
     out, i = [], 0
     for P, _ in scans:

@@ -47,8 +47,12 @@ def test_scan_normals_with_and_without_known_sensors():
     N = scan_normals(scans)
     assert all(np.all(np.einsum("ij,ij->i", n, X[m]) > 0) for n, m in zip(N, (front, back)))
     # parallel view: every point's sensor direction is the pose's +z
-    par = [(P[X[:, 2] > 0.3], _frame([0, 0, 0], parallel=True))]
-    assert np.all(scan_normals(par)[0][:, 2] > 0)
+    cap = P[X[:, 2] > 0.3]
+    assert np.all(scan_normals([(cap, _frame([0, 0, 0], parallel=True))])[0][:, 2] > 0)
+    # a scan frame whose +z points down: the assumed view makes the normals inward overall,
+    # so they are flipped to the outward majority
+    fr = Frame(0, 0.0, np.diag([1.0, -1.0, -1.0, 1.0]), 0.001, "points", None, parallel_view=True)
+    assert np.all(scan_normals([(cap, fr)])[0][:, 2] > 0)
     # a sensor origin inside the data (world-frame points, identity pose): tangent-plane
     # propagation, made outward -- still outward on a sphere
     N = scan_normals([(P, _frame([0.0, 0, 0]))])[0]
