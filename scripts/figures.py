@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Pictures of a ``surfkf fuse`` result: signed error, standard deviation, and per-frame curves.
 
-    python scripts/figures.py OUTDIR --ground-truth GT.ply [--figures DIR] [--up y] [--views 20,60 -35,60]
+    python scripts/figures.py OUTDIR --ground-truth GT.ply [--figures DIR] [--up y] [--view=20,60 --view=-35,60]
 
 Writes into ``--figures`` (default ``OUTDIR/figures``):
 
@@ -36,8 +36,9 @@ def main(argv=None) -> int:
     ap.add_argument("--ground-truth", type=Path, required=True, metavar="GT.ply")
     ap.add_argument("--figures", type=Path, default=None, help="where to write the PNGs [default: OUTDIR/figures]")
     ap.add_argument("--up", default="z", choices=("x", "y", "z"), help="world axis pointing up [default: z]")
-    ap.add_argument("--views", nargs="+", default=["20,-60", "-35,60"], metavar="ELEV,AZIM",
-                    help="camera directions in degrees [default: 20,-60 -35,60]")
+    ap.add_argument("--view", action="append", default=None, metavar="ELEV,AZIM", dest="views",
+                    help="a camera direction in degrees, repeatable; write negative ones as --view=-35,60 "
+                         "[default: 20,-60 and -35,60]")
     ap.add_argument("--size", default="560,420", help="pixels per view, W,H [default: 560,420]")
     ap.add_argument("--error-range", type=float, default=0.5, metavar="MM",
                     help="colour range of the signed error, +-MM [default: 0.5]")
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     Vg, Fg = read_mesh(args.ground_truth)
     err = signed_distances(md.V, Vg, Fg)
     size = tuple(int(x) for x in args.size.split(","))
-    views = _views(args.views)
+    views = _views(args.views or ["20,-60", "-35,60"])
     r = args.error_range * 1e-3
 
     def strip(name, values, **opt):
