@@ -17,6 +17,11 @@ Each frame (sec. 4, eqs. 25-31):
    iterated within the frame (iterated EKF) while the surface still moves by more than a small
    fraction of the vertex spacing.
 
+Depth images (:meth:`Fuser.step_depth`) skip the closest-point search of step 2: the surface is
+projected into the image (:mod:`surfkf.projective`, projective data association), so a
+linearization costs work proportional to the surface's triangles, not to the image's pixels;
+steps 1 and 3 are shared with :meth:`Fuser.step`.
+
 Where the smoothness lives is the ``memory`` setting: ``'sticky'`` (all in the prior: the surface
 keeps what it has seen), ``'rest'`` (all in the dynamics: it relaxes to the template when data
 vanish) or a blend ``alpha`` in [0, 1] (see :func:`surfkf.kalman.memory_model`).
@@ -34,6 +39,7 @@ from .dynamics import LagrangianDynamics, relaxation_damping
 from .errors import InputError
 from .kalman import InformationKalmanFilter, memory_model
 from .measurements import point_to_plane_terms, spring_terms
+from .projective import SAMPLES_PER_FACE
 from .prior import prior_order, prior_stiffness, smoothness_weight
 from .surface import TriMesh
 from .validate import as_points, as_positive, as_rng, as_sigma
@@ -46,6 +52,21 @@ __all__ = ["FuseSettings", "FrameStats", "Fuser"]
 PREPARE_FRACTION = 1e-3
 #: Default process noise (m / sqrt(s)) of 'sticky' fusion: a static object.
 STATIC_PROCESS_NOISE = 1e-5
+#: Default process noise of 'rest' and blend fusion, in sensor sigmas per sqrt(second): a
+#: deforming object.  Measured (scripts/bench_deforming.py, docs/deforming.md): with 1 sigma the
+#: filter lags a 16 mm bump moving at 30 mm/s (mean 1.04 mm, worst instant 2.9 mm) because the
+#: robust sensor rejects the moved surface's points as outliers; 3 sigma tracks it (0.17 mm)
+#: and costs at most 6 % on the slowest bump.
+DEFORMING_PROCESS_SIGMAS = 3.0
+#: The iterated EKF re-linearizes a frame while its last update moved the surface by more than
+#: this fraction of the mean edge length (RMS over vertices).
+RELINEARIZE_FRACTION = 0.02
+#: The robust model's EM runs on at most this many residuals of a frame (evenly spaced).
+ROBUST_SAMPLE = 8192
+#: Default association gate of depth frames: the larger of this many sigmas and ...
+GATE_SIGMAS = 20.0
+#: ... this many mean edge lengths.
+GATE_EDGES = 4.0
 
 
 @dataclass
@@ -68,7 +89,8 @@ class FuseSettings:
         Standard deviation of the random change of the surface per sqrt(second), metres
         (``q = process_noise**2`` per second).  How fast the object may change.  Default
         (``None``): ``STATIC_PROCESS_NOISE`` in 'sticky' mode (a static object: long memory, best
-        averaging), the sensor sigma per sqrt(second) in 'rest' and blend modes (a deforming
+        averaging), ``DEFORMING_PROCESS_SIGMAS`` (3) sensor sigmas per sqrt(second) in 'rest' and
+        blend modes (a deforming
         object: the filter must be able to leave its rest shape to follow it).
     relax_time : float
         Time constant (seconds) with which the smoothest deformation relaxes toward the rest
@@ -171,11 +193,11 @@ class Fuser:
             self._build(as_positive(info_density, "info_density"))
 
     # -- construction -------------------------------------------------------------------------
-    def _build(self, info_density: float, sigma_ref: float | None = None) -> None:
+    def _build(self, info_density: float, sigma_ref: float | None = None, *, process_noise: float | None = None) -> None:
         st = self.settings
-        q = st.process_noise
+        q = st.process_noise if process_noise is None else process_noise
         if q is None:
-            q = STATIC_PROCESS_NOISE if st.memory == "sticky" else float(sigma_ref or 1e-3)
+            q = STATIC_PROCESS_NOISE if st.memory == "sticky" else DEFORMING_PROCESS_SIGMAS * float(sigma_ref or 1e-3)
         self.process_noise = q
         n = self.template.n_vertices
         self.lam = smoothness_weight(info_density, self.smoothing, st.prior)
@@ -256,52 +278,144 @@ class Fuser:
         t0 = time.perf_counter()
         P = as_points(points)
         s = as_sigma(sigma, P.shape[0])
-        t = float(t)
-        if self.time is not None and t < self.time:
-            raise InputError(f"time: frames must not go back in time ({t} after {self.time})")
-        idx = self.frames_done if index is None else int(index)
-        stats = FrameStats(idx, t, int(P.shape[0]))
-        n = self.template.n_vertices
-        if self.kf is None:
-            if P.shape[0] == 0:
-                self.time = t
-                self.frames_done += 1
-                stats.seconds = time.perf_counter() - t0
-                return stats
+        t = self._check_time(t)
+        stats = FrameStats(self.frames_done if index is None else int(index), t, int(P.shape[0]))
+        if self.kf is None and P.shape[0]:
             seen = self.template.closest_points(P).face
             area = self.template.face_areas[np.unique(seen)].sum()
             self._build(float(np.sum(1.0 / s**2) / max(area, 1e-300)), float(np.median(s)))
-        dt = 0.0 if self.time is None else t - self.time
-        self.kf.predict(dt)
-        self.time = t
-        self.frames_done += 1
-        if P.shape[0] == 0:
-            stats.seconds = time.perf_counter() - t0
-            return stats
+        if not self._advance(t) or P.shape[0] == 0:
+            return self._finish(stats, t0)
         # Work proportional to the surface, not the frame: subsample large frames, keeping
         # their total information by scaling the weights.
-        cap = int(self.settings.points_per_vertex * n)
+        cap = int(self.settings.points_per_vertex * self.template.n_vertices)
         scale = 1.0
         if P.shape[0] > cap:
             keep = np.sort(self._rng.choice(P.shape[0], cap, replace=False))
             scale = P.shape[0] / cap
             P, s = P[keep], s[keep]
         stats.points_used = int(P.shape[0])
+
+        def linearize(mesh):
+            return self._measure(mesh, P, s), s, scale
+
+        self._iterated_update(linearize, stats)
+        return self._finish(stats, t0)
+
+    def step_depth(self, depth, intrinsics, pose, sigma, t: float, *, index: int | None = None,
+                   samples_per_face: int = SAMPLES_PER_FACE, bilinear: bool = True,
+                   gate: float | None = None) -> FrameStats:
+        """Predict to time ``t`` and fuse one depth image by projective data association.
+
+        The surface is projected into the image (:func:`surfkf.projective.projective_association`):
+        each of ``samples_per_face`` samples per triangle facing the sensor takes the depth
+        measured where it lands and gives one point-to-plane row, weighted by the number of
+        pixels it stands for.  No closest-point search: the cost per linearization is
+        proportional to the surface, not to the image.  Prediction, robust weights, the update
+        and the iterated linearization are those of :meth:`step`.
+
+        Parameters
+        ----------
+        depth : (height, width) float64
+            Metric depth along the sensor's +z (0 = no return; an all-zero image is a frame
+            without data).
+        intrinsics : Intrinsics
+            Pinhole model (``width, height, fx, fy, cx, cy``).
+        pose : (4, 4) float64
+            Sensor-to-world transform.
+        sigma : float or (height, width) float64
+            Range noise (metres).
+        t : float
+            Frame time in seconds (non-decreasing).
+        samples_per_face : int
+            Samples per triangle, a square number (1, 4, 9...).
+        bilinear : bool
+            Sub-pixel depth lookup.
+        gate : float, optional
+            Largest sample-to-measurement distance (metres) associated; default
+            ``max(GATE_SIGMAS * sigma, GATE_EDGES * mean edge)``.
+
+        Returns
+        -------
+        FrameStats
+            ``points_in``: returns in the image; ``points_used``: rows of the last linearization.
+        """
+        from .projective import as_depth_image, projective_association
+
+        t0 = time.perf_counter()
+        D = as_depth_image(depth, intrinsics)
+        t = self._check_time(t)
+        n_returns = int(np.count_nonzero(D))
+        stats = FrameStats(self.frames_done if index is None else int(index), t, n_returns)
+        s_ref = float(sigma) if np.ndim(sigma) == 0 else float(np.median(np.asarray(sigma)[D > 0])) if n_returns else 1.0
+        g = float(gate) if gate is not None else max(GATE_SIGMAS * s_ref, GATE_EDGES * self.edge)
+
+        def associate(mesh):
+            return projective_association(mesh, D, intrinsics, pose, sigma, gate=g, N=self.N,
+                                          samples_per_face=samples_per_face, bilinear=bilinear)
+
+        if self.kf is None and n_returns:
+            a = associate(self.template)
+            if a.m:
+                # the returns' information over the triangles they were associated with
+                area = self.template.face_areas[np.unique(a.face)].sum()
+                self._build(float(n_returns * np.mean(1.0 / a.sigma**2) / area), float(np.median(a.sigma)))
+        if not self._advance(t) or n_returns == 0:
+            return self._finish(stats, t0)
+
+        def linearize(mesh):
+            a = associate(mesh)
+            stats.points_used = a.m
+            return a.measurement, a.sigma, a.pixels
+
+        self._iterated_update(linearize, stats)
+        return self._finish(stats, t0)
+
+    # -- the shared parts of a frame ----------------------------------------------------------
+    def _check_time(self, t) -> float:
+        t = float(t)
+        if not np.isfinite(t):
+            raise InputError(f"time: expected a finite number, got {t}")
+        if self.time is not None and t < self.time:
+            raise InputError(f"time: frames must not go back in time ({t} after {self.time})")
+        return t
+
+    def _advance(self, t: float) -> bool:
+        """Predict to ``t`` and count the frame; ``False`` while the filter is not built yet."""
+        if self.kf is not None:
+            self.kf.predict(0.0 if self.time is None else t - self.time)
+        self.time = t
+        self.frames_done += 1
+        return self.kf is not None
+
+    @staticmethod
+    def _finish(stats: FrameStats, t0: float) -> FrameStats:
+        stats.seconds = time.perf_counter() - t0
+        return stats
+
+    def _iterated_update(self, linearize, stats: FrameStats) -> None:
+        """The iterated EKF update of one frame (eqs. 30-31), committed to the filter.
+
+        ``linearize(mesh) -> (Measurement, sigma : (p,), scale)`` attaches the frame to a surface;
+        ``scale`` (scalar or per point) multiplies the weights (information a row stands for).
+        """
         snap = self.kf.snapshot()
         u = np.array(self.kf.mean)
         total_it = 0
+        info = None
         for it in range(int(self.settings.iterations)):
-            mesh = self.template.with_vertices(self.vertices(u))
-            meas = self._measure(mesh, P, s)
+            meas, s, scale = linearize(self.template.with_vertices(self.vertices(u)))
+            if meas.m == 0:
+                break  # nothing attached (at the first linearization: a frame without data)
+            if it:
+                self.kf.restore(snap)
             w = np.ones(meas.m)
-            if self.settings.outliers != "off":
-                w, n_out = self._robust_weights(meas, s)
-                stats.outliers_rejected = n_out
-            Rinv = meas.Rinv * w * scale
+            if self.settings.outliers != "off" and len(s) >= 2:
+                w, stats.outliers_rejected = self._robust_weights(meas, s)
+            rows_per_point = meas.m // len(s)
+            Rinv = meas.Rinv * w * (np.repeat(scale, rows_per_point) if np.ndim(scale) else scale)
             if it == 0:
                 stats.residual_rms = float(np.sqrt(np.mean(meas.r**2)))
-            else:
-                self.kf.restore(snap)
             # Iterated EKF: linearized at u, d_lin - H u_pred = r + H (u - u_pred)   (eqs. 30-31)
             d_lin = meas.r + meas.H @ u
             info = self.kf.update(meas.H, Rinv, d_lin, x0=u)
@@ -310,26 +424,28 @@ class Fuser:
             step = float(np.sqrt(np.mean((u_new - u) ** 2)))
             u = u_new
             stats.linearizations = it + 1
-            if step < 0.02 * self.edge:
+            if step < RELINEARIZE_FRACTION * self.edge:
                 break
-        stats.residual_rms_after = info.residual_rms_after
+        if info is not None:
+            stats.residual_rms_after = info.residual_rms_after
         stats.solver_iterations = total_it
-        stats.seconds = time.perf_counter() - t0
-        return stats
 
     def _robust_weights(self, meas, s):
         """Contaminated-Gaussian (eq. 35) EM weights of the rows, relative to ``1/sigma^2``.
 
         The model (inlier scale, outlier fraction and spread) is re-estimated from this
-        linearization's residuals (``outliers='auto'``), or uses the fixed outlier fraction.
-        Returns the factor on ``R^-1`` per row and the number of points more likely outliers.
+        linearization's residuals (``outliers='auto'``; EM on an evenly spaced subset of at most
+        ``ROBUST_SAMPLE`` of them), or uses the fixed outlier fraction.  Returns the factor on
+        ``R^-1`` per row and the number of points more likely outliers.
         """
-        from .robust import ContaminatedGaussian
+        from .robust import ContaminatedGaussian, estimate_parameters
 
         rows_per_point = meas.m // len(s)
         rn = np.linalg.norm(meas.r.reshape(len(s), rows_per_point), axis=1)
         if self.settings.outliers == "auto":
-            model = ContaminatedGaussian.auto(rn, s, dim=rows_per_point)
+            sub = slice(None, None, max(1, -(-rn.size // ROBUST_SAMPLE)))
+            est = estimate_parameters(rn[sub], s[sub], dim=rows_per_point)
+            model = ContaminatedGaussian(est.scale * s, est.model.sigma2, est.model.epsilon, rows_per_point)
         else:
             model = ContaminatedGaussian(s, epsilon=float(self.settings.outliers), dim=rows_per_point)
         w = model.responsibilities(rn)
@@ -362,7 +478,7 @@ class Fuser:
         self.time = None if np.isnan(tm) else tm
         if int(arrays["built"]) == 0:
             return
-        self._build(float(arrays["lam_density"]), float(arrays["process_noise"]))
+        self._build(float(arrays["lam_density"]), process_noise=float(arrays["process_noise"]))
         snap = {k[3:]: np.array(v) for k, v in arrays.items() if k.startswith("kf_")}
         snap["information"] = np.array(self.kf.information)
         self.kf.restore(snap)

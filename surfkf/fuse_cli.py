@@ -47,18 +47,24 @@ def add_fuse_parser(sub, add_model_options) -> None:
     add_model_options(p)
     p.add_argument("--memory", default="sticky", type=_memory,
                    help="where smoothness lives: sticky (the surface keeps what it has seen), rest (it relaxes to "
-                        "the template when data vanish) or a blend in [0, 1] (1 = sticky) [default: sticky]")
+                        "the template when data vanish) or a blend in [0, 1] (1 = sticky); for a deforming object "
+                        "0.5 tracks best (docs/deforming.md) [default: sticky]")
     from .fuse import STATIC_PROCESS_NOISE
 
     p.add_argument("--process-noise", type=_nonneg_float, default=None, metavar="M_PER_SQRT_S",
                    help="how fast the object may change: standard deviation of its random change per sqrt(second), "
                         f"metres [default: {STATIC_PROCESS_NOISE:g} with --memory sticky (a static object), the "
-                        "sensor sigma with rest or a blend (a deforming object)]")
+                        "3 x the sensor sigma with rest or a blend (a deforming object); rule of thumb: the largest "
+                        "expected speed of the surface along its normal x sqrt(1 s), and at least 3 sigma]")
     p.add_argument("--relax-time", type=_positive_float, default=d.relax_time, metavar="SECONDS",
                    help="time constant of the relaxation to the rest shape in rest/blend mode; with frames 1 s apart "
                         f"50 empty frames relax the smoothest deformation by exp(-50/T) [default: {d.relax_time:g} s]")
     p.add_argument("--iterations", type=int, default=d.iterations,
                    help=f"maximum linearizations per frame (iterated EKF) [default: {d.iterations}]")
+    p.add_argument("--association", choices=("projective", "closest"), default="projective",
+                   help="depth frames: project the surface into the image (projective data association, cost "
+                        "proportional to the surface) or attach back-projected points to their closest surface "
+                        "points [default: projective]")
     p.add_argument("--save-frames", action="store_true", help="write OUTDIR/frames/NNNNNN.ply after every frame")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from OUTDIR/checkpoint.npz (same inputs and settings)")
@@ -116,7 +122,8 @@ def _fingerprint(seq, settings, args) -> str:
     h = hashlib.sha256()
     h.update(seq.fingerprint().encode())
     h.update(json.dumps(settings.to_dict(), sort_keys=True, default=str).encode())
-    h.update(json.dumps(dict(template=str(args.template), resolution=args.resolution, sigma=args.sigma),
+    h.update(json.dumps(dict(template=str(args.template), resolution=args.resolution, sigma=args.sigma,
+                             association=getattr(args, "association", "projective")),
                         sort_keys=True).encode())
     return h.hexdigest()
 
@@ -214,15 +221,21 @@ def run_fuse(args) -> int:
         try:
             for i in range(fuser.frames_done, len(seq)):
                 fr = seq[i]
-                P, nd = frame_points(fr)
+                sigma = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else default_sigma)
+                if fr.kind == "depth" and args.association == "projective":
+                    # Project the surface into the image instead of searching neighbours: work
+                    # proportional to the surface, not the frame's pixels (PNG depth is finite).
+                    st = fuser.step_depth(fr.depth_image(), fr.intrinsics, fr.pose, sigma, fr.time, index=i)
+                    nd = 0
+                else:
+                    P, nd = frame_points(fr)
+                    st = fuser.step(P, sigma, fr.time, index=i)
                 if nd:
                     dropped_total += nd
                     if not warned:
                         print(f"surfkf: warning: {fr.source}: dropped {nd} points with NaN/inf coordinates "
                               "(counted in report.json; further drops are not reported here)", file=sys.stderr)
                         warned = True
-                sigma = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else default_sigma)
-                st = fuser.step(P, sigma, fr.time, index=i)
                 row = dict(st.__dict__)
                 row["n_dropped_nonfinite"] = nd
                 rows.append(row)

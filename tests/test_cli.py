@@ -257,3 +257,23 @@ def test_ctrl_c_writes_checkpoint_and_exits_130(tmp_path):
     arrays, _ = load_checkpoint(out / "checkpoint.npz")
     assert 50 <= int(arrays["frames_done"]) < 400  # the run stopped early, with its state saved
     assert (out / "surface.ply").read_bytes() == b"earlier"
+
+
+def test_fuse_depth_png_sequence_both_associations(tmp_path):
+    # Depth frames: projective association (default) and closest points on the back-projected
+    # pixels reach the same object; both within a fraction of sigma of the truth.
+    import surfkf.simulate as sim
+    from surfkf import shapes
+    from surfkf.metrics import compare_meshes
+
+    V, F = shapes.blob(3)
+    seq = sim.static_sequence(V, F, 6, intrinsics=sim.Intrinsics.from_fov(96, 72, 40.0), sigma=0.001, rng=1)
+    manifest = sim.write_sequence(tmp_path / "d", seq.frames, kind="depth", sigma=0.001, depth_scale=10000.0)
+    ch = {}
+    for assoc in ("projective", "closest"):
+        out = tmp_path / assoc
+        run("fuse", manifest, "-o", out, "--association", assoc, "--quiet", "--variance", "off", check=0)
+        md = read_mesh_data(out / "surface.ply")
+        ch[assoc] = compare_meshes(md.V, md.F, V, F, n_samples=20_000)["chamfer"]
+    assert max(ch.values()) < 0.5e-3, ch
+    assert abs(ch["projective"] - ch["closest"]) < 0.2e-3, ch

@@ -1,0 +1,164 @@
+"""Projective data association of depth images (surfkf.projective) and Fuser.step_depth."""
+
+import numpy as np
+import pytest
+
+from surfkf.errors import InputError
+from surfkf.fuse import Fuser, FuseSettings
+from surfkf.measurements import point_to_plane_terms
+from surfkf.projective import face_sample_pattern, lookup_depth, project_points, projective_association
+from surfkf.shapes import blob, grid_patch
+from surfkf.simulate import Intrinsics, backproject_depth, static_sequence
+from surfkf.surface import Attachment, TriMesh
+
+K = Intrinsics.from_fov(64, 48, 40.0)
+EYE = np.eye(4)
+
+
+def facing_plane(z=0.5, size=0.1, n=11, shift=(0.0, 0.0)):
+    """A square in the plane ``z`` facing a sensor at the origin (normals along -z)."""
+    V, F = grid_patch(n, n, size, center=(shift[0], shift[1], z))
+    return TriMesh(V, F[:, ::-1])
+
+
+def test_sample_pattern_tiles_the_triangle():
+    for k in (1, 4, 9, 16):
+        B = face_sample_pattern(k)
+        assert B.shape == (k, 3)
+        np.testing.assert_allclose(B.sum(axis=1), 1.0)
+        assert (B > 0).all()
+        # equal-area tiling: the samples' mean is the centroid, and they are distinct
+        np.testing.assert_allclose(B.mean(axis=0), 1 / 3)
+        assert np.unique(np.round(B, 12), axis=0).shape[0] == k
+    with pytest.raises(InputError):
+        face_sample_pattern(2)
+
+
+def test_projection_matches_the_pinhole_model():
+    X = np.array([[0.1, -0.05, 0.5], [0.0, 0.0, -1.0]])
+    uv, z, _ = project_points(X, K, EYE)
+    np.testing.assert_allclose(uv[0], [K.fx * 0.2 + K.cx, -K.fy * 0.1 + K.cy])
+    assert z[1] < 0 and np.isnan(uv[1]).all()
+
+
+def test_bilinear_lookup_is_exact_on_a_linear_depth_ramp_and_falls_back_at_edges():
+    v, u = np.mgrid[0:K.height, 0:K.width]
+    D = 0.5 + 1e-3 * u + 2e-3 * v
+    uv = np.array([[10.3, 7.6], [0.2, 0.9]])
+    d, exact, _ = lookup_depth(D, uv)
+    np.testing.assert_allclose(d, 0.5 + 1e-3 * uv[:, 0] + 2e-3 * uv[:, 1], rtol=0, atol=1e-14)
+    assert exact.all()
+    D[8, 11] = 0.0  # a missing neighbour: the nearest pixel's return instead
+    d, exact, nearest = lookup_depth(D, uv[:1])
+    assert not exact[0] and tuple(nearest[0]) == (10, 8) and d[0] == D[8, 10]
+
+
+@pytest.mark.parametrize("bilinear", [True, False])
+def test_plane_rows_are_the_analytic_point_to_plane_residuals(bilinear):
+    mesh = facing_plane(z=0.5)
+    D = np.full((K.height, K.width), 0.52)
+    a = projective_association(mesh, D, K, EYE, 0.001, gate=0.05, samples_per_face=4, bilinear=bilinear)
+    assert a.m == mesh.n_faces * 4  # the whole square is in view and faces the sensor
+    # normal (0, 0, -1): r = n . (p - s) = -(0.52 - 0.5) for every sample
+    np.testing.assert_allclose(a.measurement.r, -0.02, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.measurement.Rinv, 1e6)
+    # rows interpolate the offsets with the barycentric weights (n . N = 1 on a plane)
+    np.testing.assert_allclose(a.measurement.H @ np.ones(mesh.n_vertices), 1.0, atol=1e-12)
+    # the same rows as the closest-point path's point-to-plane terms for this attachment
+    ref = point_to_plane_terms(mesh, a.points, a.sigma, Attachment(a.face, a.bary, a.samples, mesh.face_normals[a.face]))
+    np.testing.assert_allclose(ref.r, a.measurement.r, atol=1e-14)
+    assert abs(ref.H - a.measurement.H).max() < 1e-14
+    # the rows stand for the pixels the square covers: (0.1 m * f / 0.5 m)^2
+    np.testing.assert_allclose(a.pixels.sum(), (0.1 * K.fx / 0.5) * (0.1 * K.fy / 0.5), rtol=1e-12)
+
+
+def test_tilted_plane_residual_is_the_normal_distance():
+    # a surface at z = 0.5 and a measured plane z = 0.5 + 0.2 x: the normal distance at each
+    # sample is (0.2 x_p) n.z-component along the ray, i.e. r = -(z_p - z_s) exactly
+    mesh = facing_plane(z=0.5, size=0.08)
+    v, u = np.mgrid[0:K.height, 0:K.width]
+    xr = (u - K.cx) / K.fx  # x / z of each pixel's ray
+    D = 0.5 / (1.0 - 0.2 * xr)  # z on the ray with z = 0.5 + 0.2 x = 0.5 + 0.2 xr z
+    a = projective_association(mesh, D, K, EYE, 0.001, gate=0.05, bilinear=False)
+    assert a.m > 0
+    np.testing.assert_allclose(a.measurement.r, -(a.points[:, 2] - a.samples[:, 2]), atol=1e-14)
+    np.testing.assert_allclose(a.points[:, 2], 0.5 + 0.2 * a.points[:, 0], atol=1e-12)
+
+
+def test_back_faces_points_behind_outside_missing_and_far_get_no_rows():
+    D = np.full((K.height, K.width), 0.52)
+    front = facing_plane(z=0.5)
+    args = dict(gate=0.05)
+    assert projective_association(TriMesh(front.V, front.F[:, ::-1]), D, K, EYE, 0.001, **args).m == 0  # facing away
+    behind = facing_plane(z=-0.5)
+    behind = TriMesh(behind.V, behind.F[:, ::-1])  # faces the sensor's position, but behind it
+    assert projective_association(behind, D, K, EYE, 0.001, **args).m == 0
+    assert projective_association(facing_plane(z=0.5, shift=(1.0, 0.0)), D, K, EYE, 0.001, **args).m == 0
+    assert projective_association(front, np.zeros_like(D), K, EYE, 0.001, **args).m == 0
+    assert projective_association(front, np.full_like(D, 0.6), K, EYE, 0.001, **args).m == 0  # beyond the gate
+    # half the square outside the image: only samples that land inside get rows
+    half = facing_plane(z=0.5, size=0.4, n=41)
+    a = projective_association(half, D, K, EYE, 0.001, **args)
+    uv, _, _ = project_points(a.samples, K, EYE)
+    assert 0 < a.m < half.n_faces * 4 and a.n_candidates == a.m
+    assert (uv >= -0.5).all() and (uv[:, 0] < K.width - 0.5).all() and (uv[:, 1] < K.height - 0.5).all()
+
+
+def test_pose_moves_the_sensor():
+    # the same scene seen from a sensor translated by t and the plane translated by t
+    t = np.array([0.3, -0.2, 1.0])
+    T = np.eye(4)
+    T[:3, 3] = t
+    mesh = facing_plane(z=0.5)
+    moved = TriMesh(mesh.V + t, mesh.F)
+    D = np.full((K.height, K.width), 0.52)
+    a = projective_association(mesh, D, K, EYE, 0.001, gate=0.05)
+    b = projective_association(moved, D, K, T, 0.001, gate=0.05)
+    np.testing.assert_allclose(b.measurement.r, a.measurement.r, atol=1e-12)
+    np.testing.assert_allclose(b.points, a.points + t, atol=1e-12)
+
+
+def _clean_sequence():
+    V, F = blob(3)
+    seq = static_sequence(V, F, n_views=6, sigma=2e-4, rng=1)
+    # the template: the true shape moved 2 mm inward along a smooth field
+    tm = TriMesh(V, F)
+    u0 = -0.002 * (1.0 + 0.5 * tm.vertex_normals[:, 0])
+    return seq, TriMesh(V + u0[:, None] * tm.vertex_normals, F), -u0
+
+
+def test_step_depth_and_step_on_the_backprojected_points_reach_the_same_surface():
+    seq, template, u_true = _clean_sequence()
+    settings = FuseSettings(outliers="off")
+    a, b = Fuser(template, settings), Fuser(template, settings)
+    for fr in seq.frames:
+        K_ = fr.camera.intrinsics
+        P, _ = backproject_depth(fr.scan.depth, K_)
+        a.step(fr.camera.sensor_to_world(P), 2e-4, fr.time)
+        st = b.step_depth(fr.scan.depth, K_, fr.camera.pose, 2e-4, fr.time)
+        assert st.points_used > 0 and st.points_in == np.count_nonzero(fr.scan.depth)
+    # both recover the 2 mm offset field to a small fraction of it, and agree with each other
+    ea, eb = a.offsets - u_true, b.offsets - u_true
+    assert np.sqrt(np.mean(ea**2)) < 1.5e-4 and np.sqrt(np.mean(eb**2)) < 1.5e-4
+    assert np.sqrt(np.mean((a.offsets - b.offsets) ** 2)) < 1.5e-4
+    # the prior weight comes out alike from points and from depth images
+    assert 0.5 < b.lam / a.lam < 2.0
+
+
+def test_empty_depth_image_is_a_frame_without_data():
+    seq, template, _ = _clean_sequence()
+    fr = seq.frames[0]
+    K_ = fr.camera.intrinsics
+    empty = np.zeros((K_.height, K_.width))
+    fu = Fuser(template)
+    st = fu.step_depth(empty, K_, fr.camera.pose, 1e-3, 0.0)
+    assert fu.kf is None and st.points_in == 0 and st.points_used == 0 and fu.frames_done == 1
+    fu.step_depth(fr.scan.depth, K_, fr.camera.pose, 2e-4, 1.0)
+    u = fu.offsets
+    st = fu.step_depth(empty, K_, fr.camera.pose, 1e-3, 2.0)
+    assert st.points_in == 0 and st.linearizations == 0 and fu.time == 2.0
+    np.testing.assert_array_equal(fu.offsets, u)  # sticky, static: nothing moves without data
+    with pytest.raises(InputError):
+        fu.step_depth(empty, K_, fr.camera.pose, 1e-3, 1.0)  # back in time
+    with pytest.raises(InputError):
+        fu.step_depth(np.zeros((3, 3)), K_, fr.camera.pose, 1e-3, 3.0)
