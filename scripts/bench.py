@@ -19,6 +19,18 @@ Methods
   density-trim quantiles; the setting with the best chamfer is reported (an oracle choice: it
   uses the ground truth, which flatters Poisson).
 * ``tsdf``: open3d VoxelBlockGrid on the simulated depth images (voxel 2 mm and 1 mm).
+* ``surfkf fit (sphere template)``: ``--template sphere`` (the template nricp starts from);
+  ``surfkf slippery + robust``: ``--measurement slippery --outliers auto`` (eqs. 35-37).
+* ``nricp_amberg``: trimesh's optimal-step non-rigid ICP from the same sphere template onto the
+  SOR-cleaned cloud subsampled to 20000 points; two stiffness schedules
+  (``bench_peers.NRICP_STEPS``) x distance thresholds 0.1 and 0.3 (units of the template's
+  bounding-box diagonal; 0.03 collapses the far template: no vertex finds a match).  The best
+  chamfer is reported (an oracle choice, as for Poisson) with its seconds.  Slow: ~2.5 s per
+  iteration on 10k vertices (a sparse LU of a 40k-unknown system), so each run is capped at
+  15-16 iterations.
+
+``--methods`` selects groups (e.g. ``--methods nricp``); ``--merge`` then joins runs (rows of the
+same dataset are concatenated), so each command stays short.
 
 Outputs in ``--out``: ``results.json``, ``results.md`` (tables), ``*.png`` (bar charts) and the
 meshes/manifests used.  Distances are millimetres; definitions in :mod:`surfkf.metrics`.
@@ -40,6 +52,13 @@ import bench_peers  # noqa: E402
 
 BUNNY = ROOT.parent / "shared" / "data" / "stanford_bunny"
 THRESHOLDS = (0.5e-3, 1e-3, 2e-3)
+#: Method groups of --methods.
+METHODS = ("fit", "sphere", "slippery", "fuse", "poisson", "tsdf", "nricp")
+#: Further `surfkf fit` runs: (--methods key, row label, CLI options).
+EXTRA_FITS = (
+    ("sphere", "surfkf fit (sphere template)", ("--template", "sphere")),
+    ("slippery", "surfkf slippery + robust", ("--measurement", "slippery", "--outliers", "auto")),
+)
 
 
 # ------------------------------------------------------------------------------------------
@@ -50,7 +69,10 @@ def _score(V, F, Vg, Fg, n_samples):
     from surfkf.metrics import compare_meshes, is_closed
 
     F = np.asarray(F)
-    if F.shape[0] == 0:
+    V = np.asarray(V)
+    e = V[F[:, 1]] - V[F[:, 0]] if F.shape[0] else np.zeros((0, 3))
+    area = float(np.linalg.norm(np.cross(e, V[F[:, 2]] - V[F[:, 0]]), axis=1).sum()) if F.shape[0] else 0.0
+    if F.shape[0] == 0 or not area > 0:  # nothing, or collapsed (a failed registration)
         return dict(accuracy=float("nan"), completeness=float("nan"), chamfer=float("nan"),
                     fscore=[0.0] * len(THRESHOLDS), closed=False, n_vertices=0)
     m = compare_meshes(V, F, Vg, Fg, n_samples=n_samples, thresholds=THRESHOLDS)
@@ -83,7 +105,7 @@ def _row(method, setting, seconds, metrics, **extra):
     return r
 
 
-def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, log=_log):
+def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, fuse=True, extra_fits=(), log=_log):
     from surfkf.io import read_mesh
 
     if fit:
@@ -94,6 +116,17 @@ def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, log=_l
         rows.append(_row("surfkf fit", "defaults", dt, _score(V, F, Vg, Fg, n_samples),
                          converged=bool(rep.get("converged")), iterations=len(rep.get("iterations", []))))
         log(f"  surfkf fit: {dt:.1f} s, chamfer {rows[-1]['chamfer'] * 1e3:.3f} mm")
+    for label, opts in extra_fits:
+        stem = "surfkf_" + "".join(c if c.isalnum() else "_" for c in label)
+        out = work / f"{stem}.ply"
+        dt, _ = _cli("fit", *inputs, "-o", out, "--report", work / f"{stem}.json", "--quiet", *opts)
+        V, F = read_mesh(out)
+        rep = json.loads((work / f"{stem}.json").read_text())
+        rows.append(_row(label, " ".join(opts), dt, _score(V, F, Vg, Fg, n_samples),
+                         converged=bool(rep.get("converged")), iterations=len(rep.get("iterations", []))))
+        log(f"  {label}: {dt:.1f} s, chamfer {rows[-1]['chamfer'] * 1e3:.3f} mm")
+    if not fuse:
+        return
     outdir = work / "surfkf_fuse"
     dt, _ = _cli("fuse", *inputs, "-o", outdir, "--quiet")
     V, F = read_mesh(outdir / "surface.ply")
@@ -124,11 +157,34 @@ def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origin
             rows.append(_row("poisson (untuned)", f"depth 8, trim 0, normals {orient}", sweep[j]["seconds"], m8))
 
 
+def _run_nricp(rows, V0, F0, P, Vg, Fg, n_samples, *, quick=False, log=_log):
+    """trimesh ``nricp_amberg`` from the surfkf sphere template; best schedule by chamfer (oracle)."""
+    if quick:
+        sched = {"amberg": [[1.0, 0, 0.5, 1]]}
+        cands = bench_peers.nricp_sweep(V0, F0, P, schedules=sched, thresholds=(0.1,), max_points=2000)
+    else:
+        cands = bench_peers.nricp_sweep(V0, F0, P, thresholds=(0.1, 0.3))
+    pick_samples = max(2000, n_samples // 4)
+    sweep = []
+    for c in cands:
+        m = _score(c["V"], c["F"], Vg, Fg, pick_samples)
+        sweep.append(dict(schedule=c["schedule"], threshold=c["threshold"], seconds=c["seconds"],
+                          chamfer=m["chamfer"], fscore=m["fscore"]))
+        log(f"  nricp {c['schedule']}, threshold {c['threshold']:g}: {c['seconds']:.1f} s, "
+            f"chamfer {m['chamfer'] * 1e3:.3f} mm")
+    i = int(np.nanargmin([s["chamfer"] for s in sweep]))
+    best = cands[i]
+    m = _score(best["V"], best["F"], Vg, Fg, n_samples)
+    rows.append(_row("nricp_amberg (best of sweep)",
+                     f"{best['schedule']}, threshold {best['threshold']:g}, sphere template, "
+                     f"{best['n_target']} target points", best["seconds"], m, sweep=sweep))
+
+
 # ------------------------------------------------------------------------------------------
 # datasets
 
 
-def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log) -> list:
+def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log, methods=None) -> list:
     from surfkf.shapes import blob
     from surfkf.simulate import Intrinsics, depth_scan_to_points, static_sequence, write_sequence
 
@@ -150,15 +206,26 @@ def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log) -> li
     P, O = np.vstack(P), np.vstack(O)
     log(f"synthetic-{mode}: {len(seq.frames)} views, {P.shape[0]} points, truth {V.shape[0]} vertices")
     rows: list = []
-    _run_surfkf(rows, [manifest], work, V, F, n_samples, log=log)
-    depths, trims = ((6,), (0.0, 0.05)) if quick else ((7, 8, 9), (0.0, 0.01, 0.02, 0.05, 0.1))
-    _run_poisson(rows, P, O, V, F, n_samples, depths, trims, log=log)
-    K = seq.frames[0].camera.intrinsics.K
-    for vox in ((0.002,) if quick else (0.002, 0.001)):
-        Vt, Ft, dt = bench_peers.tsdf_fuse([fr.scan.depth for fr in seq.frames], K,
-                                           [fr.camera.pose for fr in seq.frames], vox)
-        rows.append(_row("tsdf", f"voxel {vox * 1e3:g} mm", dt, _score(Vt, Ft, V, F, n_samples)))
-        log(f"  tsdf {vox * 1e3:g} mm: {dt:.1f} s, chamfer {rows[-1]['chamfer'] * 1e3:.3f} mm")
+    methods = set(METHODS if methods is None else methods)
+    extra = [(label, opts) for key, label, opts in EXTRA_FITS if key in methods]
+    if {"fit", "fuse"} & methods or extra:
+        _run_surfkf(rows, [manifest], work, V, F, n_samples, fit="fit" in methods, fuse="fuse" in methods,
+                    extra_fits=extra, log=log)
+    if "poisson" in methods:
+        depths, trims = ((6,), (0.0, 0.05)) if quick else ((7, 8, 9), (0.0, 0.01, 0.02, 0.05, 0.1))
+        _run_poisson(rows, P, O, V, F, n_samples, depths, trims, log=log)
+    if "tsdf" in methods:
+        K = seq.frames[0].camera.intrinsics.K
+        for vox in ((0.002,) if quick else (0.002, 0.001)):
+            Vt, Ft, dt = bench_peers.tsdf_fuse([fr.scan.depth for fr in seq.frames], K,
+                                               [fr.camera.pose for fr in seq.frames], vox)
+            rows.append(_row("tsdf", f"voxel {vox * 1e3:g} mm", dt, _score(Vt, Ft, V, F, n_samples)))
+            log(f"  tsdf {vox * 1e3:g} mm: {dt:.1f} s, chamfer {rows[-1]['chamfer'] * 1e3:.3f} mm")
+    if "nricp" in methods:
+        from surfkf.templates import sphere_template
+
+        T = sphere_template(P)  # the template of `surfkf fit --template sphere`
+        _run_nricp(rows, T.V, T.F, P, V, F, n_samples, quick=quick, log=log)
     return rows
 
 
@@ -256,6 +323,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     ap.add_argument("--modes", default="ray,box", help="synthetic outlier modes, comma-separated [default: ray,box]")
     ap.add_argument("--no-bunny", action="store_true", help="skip the Stanford bunny")
+    ap.add_argument("--methods", default=",".join(METHODS),
+                    help=f"comma-separated subset of {','.join(METHODS)} (synthetic data) [default: all]")
     ap.add_argument("--bunny-fit", action="store_true",
                     help="also run 'surfkf fit' on the bunny (slow: > 5 min on 2 cores)")
     ap.add_argument("--merge", default=None, metavar="RESULTS.json",
@@ -270,12 +339,17 @@ def main(argv=None) -> int:
     results = dict(command="python scripts/bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                    n_samples=n_samples, thresholds_m=list(THRESHOLDS), datasets={})
     for mode in [m for m in args.modes.split(",") if m]:
-        results["datasets"][f"synthetic-{mode}"] = synthetic(mode, out, args.quick, n_samples)
+        results["datasets"][f"synthetic-{mode}"] = synthetic(mode, out, args.quick, n_samples,
+                                                             methods=[m for m in args.methods.split(",") if m])
     if not args.no_bunny:
         results["datasets"]["bunny"] = bunny(out, args.quick, n_samples, with_fit=args.bunny_fit)
     if args.merge:
         old = json.loads(Path(args.merge).read_text())
-        results["datasets"] = {**old["datasets"], **results["datasets"]}
+        # Rows of a dataset in both runs are concatenated (earlier run first).
+        merged = dict(old["datasets"])
+        for name, rows in results["datasets"].items():
+            merged[name] = (merged.get(name) or []) + (rows or []) if name in merged else rows
+        results["datasets"] = merged
         results["command"] = old["command"] + " && " + results["command"]
     results["total_seconds"] = time.perf_counter() - t0
     results["figures"] = figures(results, out)

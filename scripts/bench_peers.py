@@ -1,4 +1,4 @@
-"""Peer reconstruction methods for ``scripts/bench.py`` (open3d only; no surfkf imports).
+"""Peer reconstruction methods for ``scripts/bench.py`` (open3d and trimesh; no surfkf imports).
 
 * :func:`poisson_sweep` -- screened Poisson surface reconstruction (Kazhdan & Hoppe 2013, open3d's
   implementation) run the way a competent user would: statistical outlier removal, normals from
@@ -6,6 +6,9 @@
   a sweep over octree depths and low-density trims.
 * :func:`tsdf_fuse` -- truncated signed distance fusion of depth images (Curless & Levoy 1996,
   open3d ``VoxelBlockGrid``), marching cubes at the end.
+* :func:`nricp_sweep` -- optimal-step non-rigid ICP (Amberg et al. 2007, trimesh's
+  ``registration.nricp_amberg``) of a template mesh onto the cleaned, subsampled cloud, for
+  several stiffness schedules and distance thresholds.
 
 Every function returns plain numpy arrays ``V : (n, 3) float64, F : (m, 3) int64`` and the
 seconds it took, so the caller can score them with any metric.
@@ -176,3 +179,64 @@ def tsdf_fuse(depths, K, poses, voxel: float, *, trunc_voxels: float = 4.0, dept
     V = np.asarray(mesh.vertices, dtype=np.float64)
     F = np.asarray(mesh.triangles, dtype=np.int64)
     return V, F, time.perf_counter() - t0
+
+
+#: Stiffness schedules ``[(ws, wl, wn, max_iter), ...]`` of :func:`nricp_sweep` (trimesh units: the
+#: template scaled to its bounding-box diagonal; ``wl`` unused without landmarks).
+NRICP_STEPS = {
+    # trimesh's default schedule (at most 4 instead of 10 iterations per stage: ~2.5 s each here)
+    "trimesh default": [[0.01, 10, 0.5, 4], [0.02, 5, 0.5, 4], [0.03, 2.5, 0.5, 4], [0.01, 0, 0.0, 4]],
+    # Amberg et al.: stiffness decreasing from stiff (near-affine) to loose, normals weighted
+    "amberg 10 -> 0.1": [[10.0, 0, 0.5, 3], [3.0, 0, 0.5, 3], [1.0, 0, 0.5, 3], [0.3, 0, 0.5, 3],
+                          [0.1, 0, 0.5, 3]],
+}
+
+
+def nricp_sweep(V, F, points, *, schedules=None, thresholds=(0.1, 0.3), max_points: int = 20000,
+                sor_neighbors: int = 20, sor_std: float = 2.0, rng=0):
+    """Non-rigid ICP (Amberg et al. 2007) of the mesh ``(V, F)`` onto a point cloud, several settings.
+
+    Parameters
+    ----------
+    V : (n, 3) float64, F : (t, 3) int64
+        Template (the source mesh; its faces are kept).
+    points : (m, 3) float64
+        Target cloud; cleaned by statistical outlier removal and subsampled at random to at most
+        ``max_points`` (``nricp_amberg`` matches every template vertex to its nearest target point
+        and refactors a ``4n x 4n`` system per iteration: a full cloud only adds query time).
+    schedules : dict of name -> steps, optional
+        Default :data:`NRICP_STEPS`.
+    thresholds : sequence of float
+        ``distance_threshold`` values (template-scaled units: 0.1 is a tenth of the template's
+        bounding-box diagonal) beyond which a match gets zero weight.
+
+    Returns
+    -------
+    list of dict
+        ``{"schedule", "threshold", "V", "F", "seconds", "n_target"}`` per setting; ``seconds``
+        includes the cleaning and subsampling.
+    """
+    import trimesh
+    from trimesh.registration import nricp_amberg
+
+    o3d = _o3d()
+    t0 = time.perf_counter()
+    P = np.asarray(points, dtype=np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    _, keep = pcd.remove_statistical_outlier(nb_neighbors=sor_neighbors, std_ratio=sor_std)
+    Q = P[np.asarray(keep, dtype=np.int64)]
+    if Q.shape[0] > max_points:
+        Q = Q[np.sort(np.random.default_rng(rng).choice(Q.shape[0], max_points, replace=False))]
+    t_prep = time.perf_counter() - t0
+    out = []
+    for name, steps in (schedules or NRICP_STEPS).items():
+        for thr in thresholds:
+            t1 = time.perf_counter()
+            src = trimesh.Trimesh(np.array(V, dtype=np.float64), np.array(F, dtype=np.int64), process=False)
+            # A point-cloud target needs use_faces=False (trimesh 4.x/5.x reads .faces otherwise);
+            # target normals then come from PCA over neighbors_count points.
+            X = nricp_amberg(src, Q.copy(), steps=steps, distance_threshold=float(thr), use_faces=False)
+            out.append(dict(schedule=name, threshold=float(thr), V=np.asarray(X, dtype=np.float64),
+                            F=np.array(F, dtype=np.int64), n_target=int(Q.shape[0]),
+                            seconds=t_prep + time.perf_counter() - t1))
+    return out

@@ -13,6 +13,12 @@ The fit alternates two steps until the surface stops moving:
 With fixed-attachment springs the step minimizes an upper bound of the true energy (prior plus
 squared point-to-surface distances), so the total energy decreases monotonically
 (majorize-minimize); the convergence test is on the relative energy decrease and the step size.
+
+While the surface is still adapting (travelling from the template, annealing the robust sensor)
+only a fixed, order-independent subsample of the points (about ``ADAPT_POINTS_PER_VERTEX`` per
+vertex, stiffnesses scaled up to keep the data information) is attached: closest-point queries
+from a far template are the most expensive step of the fit, and accuracy only matters once the
+objective is frozen, where every point is used.
 """
 
 from __future__ import annotations
@@ -37,6 +43,14 @@ __all__ = ["FitResult", "fit_surface"]
 WARMUP = 3
 #: Upper bound of the robust inlier scale relative to the nominal sigma.
 ROBUST_MAX_SCALE = 20.0
+#: Data points per template vertex attached while the fit adapts (all points afterwards).
+ADAPT_POINTS_PER_VERTEX = 3.0
+#: Relative residual tolerance of the multigrid solves while the fit adapts.
+ADAPT_RTOL = 1e-3
+#: Slippery springs in the fit: pairs below exp(-SLIPPERY_PRUNE_LOG) of a point's best triangle
+#: are dropped (1e-7: far below the float32 precision of the attachments; 3x fewer pairs than
+#: the exhaustive default of :func:`surfkf.slippery.slippery_terms`).
+SLIPPERY_PRUNE_LOG = 16.0
 
 
 @dataclass
@@ -85,44 +99,89 @@ class FitResult:
         return self.mesh.F
 
 
-def isolated_points(P: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
+def isolated_points(P: np.ndarray, k: int = 8, factor: float = 3.0, subset=None) -> np.ndarray:
     """Mask of points far from their ``k`` nearest neighbours (kd-tree): likely gross outliers.
 
     A point is isolated when its distance to its k-th neighbour exceeds ``factor`` times the
     median of that distance over all points (scans sample surfaces densely; outliers along rays
-    or in the bounding box are sparse).
+    or in the bounding box are sparse).  With ``subset`` (a boolean mask or indices) only those
+    points are tested (against all of ``P``; the median over the subset) and the mask has the
+    subset's length.
     """
     from scipy.spatial import cKDTree
 
-    if P.shape[0] <= k:
-        return np.zeros(P.shape[0], bool)
-    dk = cKDTree(P).query(P, k=k + 1)[0][:, -1]
+    Q = P if subset is None else P[subset]
+    if P.shape[0] <= k or Q.shape[0] == 0:
+        return np.zeros(Q.shape[0], bool)
+    dk = cKDTree(P).query(Q, k=k + 1)[0][:, -1]
     return dk > factor * np.median(dk)
+
+
+def hash_subsample(P: np.ndarray, fraction: float) -> np.ndarray:
+    """Mask keeping about ``fraction`` of the points, chosen by a hash of their coordinates.
+
+    The choice depends only on each point's own coordinates (rounded to float32), so it does not
+    depend on the order of the points or on their input precision, and needs no random state.
+    """
+    if fraction >= 1.0:
+        return np.ones(P.shape[0], bool)
+    b = np.ascontiguousarray(P, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    h = np.zeros(P.shape[0], np.uint64)
+    with np.errstate(over="ignore"):
+        for c in range(b.shape[1]):  # splitmix64-style mixing of each coordinate's bits
+            h = (h ^ b[:, c]) * np.uint64(0x9E3779B97F4A7C15)
+            h ^= h >> np.uint64(31)
+            h *= np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(29)
+    return (h >> np.uint64(11)).astype(np.float64) < fraction * float(2**53)
 
 
 class _DataModel:
     """The data term of the fit: Gaussian springs, or contaminated-Gaussian springs (eq. 35).
 
     The robust sensor is annealed while the fit adapts: the lower bound on the inlier noise scale
-    starts at the robust spread of the template's residuals and halves whenever the surface has
-    settled at the current scale (RMS step below half of it), down to the nominal sigma; EM
-    estimates scale, epsilon and the outlier spread within those bounds.  A far template (all residuals large) thus starts with everything
-    an inlier and sharpens as it approaches the data; then the model is frozen.
+    starts at the robust spread of the template's residuals and, whenever the surface has settled
+    at the current scale (RMS step below half of it), drops to twice the robust spread of the
+    current residuals (at least halving, never below the nominal sigma); EM estimates scale,
+    epsilon and the outlier spread within those bounds.  A far template (all residuals large)
+    thus starts with everything an inlier and sharpens as it approaches the data; then the model
+    is frozen.
+
+    While adapting, a hash subsample of the points is used (see :func:`hash_subsample`), without
+    its isolated points, with stiffnesses scaled by ``1 / fraction`` so that the information (and
+    the prior weight that follows it) is that of all the non-isolated points.  Slippery springs
+    (expensive: a dozen point-triangle pairs per point) start once the objective is frozen; the
+    surface adapts with closest-point springs.
     """
 
-    def __init__(self, P, s, measurement, outliers):
+    def __init__(self, P, s, measurement, outliers, n_vertices):
         self.P, self.s, self.measurement, self.outliers = P, s, measurement, outliers
         self.kind = "point-to-plane" if measurement == "point-to-plane" else "spring"
         self.areas = None  # slippery: the quadrature measure, frozen with the sensor model
         self.model = None
         self.frozen = False
         self.start = None
-        self.it = 0
+        self.lo = None
+        self.spread = None
         lo, hi = P.min(axis=0), P.max(axis=0)
         self.extent = float(np.linalg.norm(hi - lo)) or 1.0
-        # While adapting, isolated points are left out: a far template cannot yet tell them
-        # from data, and sparse outliers in front of the surface would hold it back.
-        self.dense = None if outliers == "off" else ~isolated_points(P)
+        m = P.shape[0]
+        sub = np.flatnonzero(hash_subsample(P, ADAPT_POINTS_PER_VERTEX * n_vertices / m))
+        if sub.size < 4:
+            sub = np.arange(m)
+        if outliers != "off":
+            # While adapting, isolated points are left out: a far template cannot yet tell them
+            # from data, and sparse outliers in front of the surface would hold it back.
+            dense = ~isolated_points(P, subset=sub)
+            if dense.sum() >= 4:
+                # Stiffness scale: the subsample stands for all non-isolated points.
+                self.weight = m * float(dense.mean()) / int(dense.sum())
+                sub = sub[dense]
+            else:
+                self.weight = m / sub.size
+        else:
+            self.weight = m / sub.size
+        self.sub = sub
         self.use_all = False
 
     def finish_adapting(self) -> None:
@@ -130,61 +189,71 @@ class _DataModel:
         self.use_all = True
         self.model = None
 
-    def lower_scale(self) -> float:
-        return min(ROBUST_MAX_SCALE, max(1.0, self.start * 0.5**self.it))
-
     @property
     def annealed(self) -> bool:
-        return self.outliers == "off" or (self.start is not None and self.lower_scale() <= 1.0)
+        return self.outliers == "off" or (self.lo is not None and self.lo <= 1.0)
 
     def advance(self, step_rms: float) -> None:
-        """Halve the lower noise-scale bound once the surface has settled at the current one."""
-        if self.start is not None and step_rms < 0.5 * self.lower_scale() * float(np.median(self.s)):
-            self.it += 1
+        """Lower the noise-scale bound once the surface has settled at the current one."""
+        if self.lo is not None and step_rms < 0.5 * self.lo * float(np.median(self.s)):
+            self.lo = max(1.0, min(0.5 * self.lo, 2.0 * self.spread))
 
     def terms(self, mesh, N):
         """``(Measurement, true data energy, inlier probabilities or None)`` at ``mesh``."""
+        if self.use_all:
+            P, s, wt = self.P, self.s, 1.0
+        else:
+            P, s, wt = self.P[self.sub], self.s[self.sub], self.weight
+        slippery = self.measurement == "slippery" and self.use_all
         if self.outliers == "off":
-            if self.measurement == "slippery":
-                return self._slippery(mesh, N, self.P, self.s, None)
-            att = mesh.closest_points(self.P)
+            if slippery:
+                return self._slippery(mesh, N, P, s, None)
+            att = mesh.closest_points(P)
             make = spring_terms if self.kind == "spring" else point_to_plane_terms
-            meas = make(mesh, self.P, self.s, att, N)
-            return meas, meas.energy(), None
+            meas = make(mesh, P, s, att, N)
+            return _scaled(meas, wt), wt * meas.energy(), None
         from .robust import ContaminatedGaussian, estimate_parameters, robust_terms
 
-        if not self.use_all and self.dense is not None and self.dense.sum() >= 4:
-            P, s = self.P[self.dense], self.s[self.dense]
-        else:
-            P, s = self.P, self.s
         att = mesh.closest_points(P)
         d = P - att.points
         r = np.linalg.norm(d, axis=1) if self.kind == "spring" else np.abs(np.einsum("mj,mj->m", att.normals, d))
         if not self.frozen or self.model is None:
+            self.spread = float(np.median(r / s) / 0.6745)
             if self.start is None:
-                self.start = float(np.median(r / s) / 0.6745)
-            lo = self.lower_scale()
+                self.start = self.spread
+                self.lo = min(ROBUST_MAX_SCALE, max(1.0, self.start))
             if self.outliers == "auto":
                 self.model = estimate_parameters(r, s, extent=self.extent,
-                                                 scale_bounds=(lo, ROBUST_MAX_SCALE)).model
+                                                 scale_bounds=(self.lo, ROBUST_MAX_SCALE)).model
             else:
-                self.model = ContaminatedGaussian(s * lo, epsilon=float(self.outliers))
-        if self.measurement == "slippery":
+                self.model = ContaminatedGaussian(s * self.lo, epsilon=float(self.outliers))
+        if slippery:
             return self._slippery(mesh, N, P, None, self.model)
         meas, st = robust_terms(mesh, P, self.model, att, N, kind=self.kind)
-        return meas, st.energy, st.responsibilities
+        return _scaled(meas, wt), wt * st.energy, st.responsibilities
 
     def _slippery(self, mesh, N, P, s, model):
         """Slippery springs (eqs. 36-37), Gaussian or contaminated-Gaussian kernel."""
-        from .slippery import slippery_terms
+        from .slippery import auto_k, slippery_terms
 
-        if self.frozen and self.areas is None:
+        if self.areas is None:
             self.areas = mesh.face_areas.copy()  # a fixed measure keeps the EM bound exact
+            # Triangles within 3 sigma (plus an edge) of the closest point; with the pruning
+            # below the rest carry less than 1e-6 of a point's responsibility.
+            self.k = auto_k(mesh, s if model is None else model.sigma1, radius=3.0)
+        kw = dict(areas=self.areas, prune_log=SLIPPERY_PRUNE_LOG, k=self.k)
         if model is None:
-            meas, st = slippery_terms(mesh, P, s, N, areas=self.areas)
+            meas, st = slippery_terms(mesh, P, s, N, **kw)
             return meas, st.energy, None
-        meas, st = slippery_terms(mesh, P, None, N, kernel=model, areas=self.areas)
+        meas, st = slippery_terms(mesh, P, None, N, kernel=model, **kw)
         return meas, st.energy, 1.0 - st.outlier
+
+
+def _scaled(meas, weight: float):
+    """The measurement with its stiffnesses multiplied by ``weight``."""
+    if weight == 1.0:
+        return meas
+    return type(meas)(meas.H, meas.Rinv * weight, meas.r)
 
 
 def fit_surface(
@@ -254,6 +323,13 @@ def fit_surface(
     residuals: an annealing from the template's scale down to the sensor's.  Then both are
     frozen, the objective is fixed, and every further iteration is a majorize-minimize step
     whose true energy (prior + ``sum -log p(d_i | closest point)``) cannot increase.
+
+    The adaptation attaches a fixed hash subsample of about ``ADAPT_POINTS_PER_VERTEX`` points
+    per vertex (stiffnesses scaled to the full information) and solves to ``ADAPT_RTOL``; with
+    ``measurement='slippery'`` it uses closest-point springs, and the slippery springs (the
+    frozen objective) start with the first majorize-minimize iteration.  The convergence test is
+    made on the true energy at the re-attached surface, which then also gives the posterior
+    system: no extra evaluation after the last step.
     """
     if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2:
         arrays = [as_points(p, f"points[{i}]") for i, p in enumerate(points)]
@@ -277,16 +353,18 @@ def fit_surface(
     mesh = tmpl
     K = prior_stiffness(tmpl, prior)
     ell = tmpl.mean_edge_length if smoothing is None else as_positive(smoothing, "smoothing")
-    data = _DataModel(P, s, measurement, outliers)
+    data = _DataModel(P, s, measurement, outliers, tmpl.n_vertices)
     result = FitResult(mesh, tmpl, settings=dict(
         template=template if isinstance(template, str) else "mesh", n_vertices=tmpl.n_vertices,
         prior=prior, smoothing=ell, measurement=measurement, outliers=outliers, n_points=int(P.shape[0]),
+        adapt_points=int(data.sub.size),
     ))
     solver = None
     edge = tmpl.mean_edge_length
     frozen_at = None
     lam = None
-    for it in range(max_iterations):
+    step_rms = np.inf
+    for it in range(max_iterations + 1):
         t0 = time.perf_counter()
         N = mesh.vertex_normals
         meas, E_data, inlier = data.terms(mesh, N)
@@ -303,7 +381,15 @@ def fit_surface(
         if it == 0:
             result.energy.append(E)
         else:
-            result.energy[-1] = E  # the true energy at the new surface, re-attached
+            # The true energy at the new surface, re-attached; from frozen_at on all energies
+            # belong to one objective, so the decrease is a convergence test.
+            E_prev = result.energy[-2] if frozen_at is not None and it > frozen_at else None
+            result.energy[-1] = E
+            if E_prev is not None and (E_prev - E) / max(abs(E_prev), 1e-300) < tol and step_rms < 1e-3 * edge:
+                result.converged = True
+                break
+        if it == max_iterations:
+            break
         A = (Ap + Ad).tocsr()
         # A vertex that no data touch and whose prior row vanishes would be singular.
         A = A + sp.diags(np.full(A.shape[0], 1e-12 * (A.diagonal().mean() + 1e-300)))
@@ -312,7 +398,9 @@ def fit_surface(
             solver = MapSolver(A, order=prior_order(prior), coordinates=mesh.V, rtol=rtol)
         else:
             solver.update(A)
-        delta, info = solver.solve(b)
+        # Any CG iterate lowers the quadratic majorizer (CG minimizes it over growing Krylov
+        # spaces from 0), so a loose tolerance while adapting costs no monotonicity.
+        delta, info = solver.solve(b, rtol=max(rtol, ADAPT_RTOL) if frozen_at is None else rtol)
         # Majorizer value after the step (exact: the offset energy is quadratic).
         E_new = E - float(b @ delta) + 0.5 * float(delta @ (A @ delta))
         mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
@@ -335,15 +423,8 @@ def fit_surface(
             if (it >= WARMUP - 1 and data.annealed and step_rms < 0.1 * edge) or it + 1 >= max_adapt:
                 frozen_at = it + 1
                 data.finish_adapting()
-        elif (E - E_new) / max(abs(E), 1e-300) < tol and step_rms < 1e-3 * edge:
-            result.converged = True
-            break
-    # Final energy and posterior system at the final attachments.
-    N = mesh.vertex_normals
-    meas, E_data, _ = data.terms(mesh, N)
-    Ap, _, Ep = offset_prior(K, mesh.V, N, lam)
-    result.energy[-1] = Ep + E_data
-    result.system = (Ap + meas.normal_equations()[0]).tocsr()
+    # The posterior system at the final surface and attachments (the last evaluation above).
+    result.system = (Ap + Ad).tocsr()
     result.settings["frozen_at"] = frozen_at
     result.settings["smoothing"] = ell
     result.settings["prior_weight"] = lam

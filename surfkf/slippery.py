@@ -369,7 +369,7 @@ def _neighbourhoods(mesh: TriMesh, att, k: int) -> np.ndarray:
 CHUNK = 16384
 
 
-def _chunk_attach(fr: _Faces, P, s, faces, areas_ratio, moments):
+def _chunk_attach(fr: _Faces, P, s, faces, areas_ratio, moments, prune_log=PRUNE_LOG):
     """Per pair of one block of points: log I_ij, kept mask, posterior (mean, covariance) in 2-D."""
     m, k = faces.shape
     rel = P[:, None, :] - fr.o[faces]  # (m, k, 3)
@@ -394,8 +394,8 @@ def _chunk_attach(fr: _Faces, P, s, faces, areas_ratio, moments):
     b = np.argmax(bound, axis=1)
     Mb, _, _ = _edge_moments(rho[rows, b], tA[rows, b], tB[rows, b], ne[rows, b], te[rows, b], False)
     with np.errstate(divide="ignore"):
-        ref = np.maximum(logphi[rows, b] + np.log(Mb), bound[rows, b] - 2 * PRUNE_LOG)
-    keep = ok & (bound >= (ref - PRUNE_LOG)[:, None])
+        ref = np.maximum(logphi[rows, b] + np.log(Mb), bound[rows, b] - 2 * prune_log)
+    keep = ok & (bound >= (ref - prune_log)[:, None])
     M, m1, m2 = _edge_moments(rho[keep], tA[keep], tB[keep], ne[keep], te[keep], moments)
     # Where the mass underflows (foot > ~37 sigma from the triangle, in its plane: points far
     # beyond an open surface's edge), use the supporting half-plane value Phi(-D) and put the
@@ -424,12 +424,12 @@ def _chunk_attach(fr: _Faces, P, s, faces, areas_ratio, moments):
     return logI, keep, Mfull, post
 
 
-def _block_attach(fr, P, s, faces, r0, model, ratio, moments):
+def _block_attach(fr, P, s, faces, r0, model, ratio, moments, prune_log=PRUNE_LOG):
     """E-step of one block of points: energies, responsibilities, outlier part, posteriors."""
     from scipy.special import logsumexp
 
     m = P.shape[0]
-    logI, keep, Mass, post = _chunk_attach(fr, P, s, faces, ratio, moments)
+    logI, keep, Mass, post = _chunk_attach(fr, P, s, faces, ratio, moments, prune_log)
     with np.errstate(divide="ignore"):
         logS = logsumexp(logI, axis=1)
     if model is None:
@@ -492,7 +492,8 @@ def _check(mesh, points, sigma, k, kernel, areas, N=None):
     return P, s, model, k, areas, N
 
 
-def slippery_energy(mesh: TriMesh, points, sigma=None, *, k="auto", kernel="gaussian", areas=None) -> float:
+def slippery_energy(mesh: TriMesh, points, sigma=None, *, k="auto", kernel="gaussian", areas=None,
+                    prune_log: float = PRUNE_LOG) -> float:
     """Discretized eq. (37) summed over the points, at the surface ``mesh``.
 
     Parameters
@@ -508,6 +509,9 @@ def slippery_energy(mesh: TriMesh, points, sigma=None, *, k="auto", kernel="gaus
         ``p_i``: Gaussian, or eq. (35) (``'contaminated'`` is ``ContaminatedGaussian(sigma)``).
     areas : (t,) float64, optional
         Fixed parameter-domain areas of the triangles (see the module notes).
+    prune_log : float
+        Triangles whose bound is below ``exp(-prune_log)`` times the point's best triangle are
+        left out (see the module notes); use the value given to :func:`slippery_terms`.
 
     Returns
     -------
@@ -516,10 +520,11 @@ def slippery_energy(mesh: TriMesh, points, sigma=None, *, k="auto", kernel="gaus
         the Gaussian kernel), ``r_i`` the closest-point distance.
     """
     P, s, model, k, areas, _ = _check(mesh, points, sigma, k, kernel, areas)
+    prune_log = as_positive(prune_log, "prune_log")
     if P.shape[0] == 0:
         return 0.0
     att, r0, faces, fr, ratio, blocks = _blocks(mesh, P, k, areas)
-    return float(sum(_block_attach(fr, P[b], s[b], faces[b], r0[b], _model_block(model, b), ratio, False)
+    return float(sum(_block_attach(fr, P[b], s[b], faces[b], r0[b], _model_block(model, b), ratio, False, prune_log)
                      ["energies"].sum() for b in blocks))
 
 
@@ -549,6 +554,7 @@ def slippery_terms(
     kernel="gaussian",
     areas=None,
     prune: float = 1e-12,
+    prune_log: float = PRUNE_LOG,
 ) -> tuple[Measurement, SlipperyStats]:
     """Slippery springs in the normal-offset parameterization ``X = X0 + diag(delta) N`` (one EM step).
 
@@ -574,6 +580,11 @@ def slippery_terms(
         :func:`slippery_energy`.
     prune : float
         Pairs with responsibility below this carry no rows (reported as ``stats.dropped``).
+    prune_log : float
+        Triangles whose upper bound is below ``exp(-prune_log)`` times the point's best triangle
+        are not evaluated at all (default ``PRUNE_LOG = 40``: exhaustive).  A fit can use ~16:
+        the neglected responsibility is then below ``k e^-16`` per point (3e-6 for ``k = 26``;
+        not counted in ``stats.dropped``) and a third of the pairs go.
 
     Returns
     -------
@@ -591,6 +602,7 @@ def slippery_terms(
     """
     P, s, model, k, areas, N = _check(mesh, points, sigma, k, kernel, areas, N)
     prune = as_positive(prune, "prune", allow_zero=True)
+    prune_log = as_positive(prune_log, "prune_log")
     m, n = P.shape[0], mesh.n_vertices
     if m == 0:
         z = np.zeros(0)
@@ -602,7 +614,7 @@ def slippery_terms(
     n_pairs = 0
     for b in blocks:
         mod = _model_block(model, b)
-        st = _block_attach(fr, P[b], s[b], faces[b], r0[b], mod, ratio, True)
+        st = _block_attach(fr, P[b], s[b], faces[b], r0[b], mod, ratio, True, prune_log)
         rows, drop, npair = _block_rows(mesh, fr, N, P[b], s[b], faces[b], st, prune)
         if mod is not None:  # outlier component: the closest-point spring, stiffness a_out / sigma2^2
             acols = mesh.F[att.face[b]]

@@ -110,3 +110,15 @@ def test_fit_rejects_bad_input():
         fit_surface(_sphere_points(100), measurement="glue")
     with pytest.raises(InputError, match="prior"):
         fit_surface(_sphere_points(100), prior="rubber")
+
+
+def test_adapt_subsample_is_order_and_precision_independent():
+    from surfkf.fit import hash_subsample
+
+    P = _sphere_points(20000, seed=3)
+    keep = hash_subsample(P, 0.25)
+    assert abs(keep.mean() - 0.25) < 0.02  # about the requested fraction
+    perm = np.random.default_rng(1).permutation(P.shape[0])
+    assert np.array_equal(hash_subsample(P[perm], 0.25), keep[perm])
+    assert np.array_equal(hash_subsample(P.astype(np.float32), 0.25), keep)
+    assert hash_subsample(P, 1.0).all()
