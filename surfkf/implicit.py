@@ -181,7 +181,7 @@ def point_areas(points, k: int = 10) -> np.ndarray:
 
 
 def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS, margin: int = 6,
-                    screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-7) -> IndicatorField:
+                    screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-5) -> IndicatorField:
     """Minimise the module's energy ``E(f)`` for oriented samples.
 
     Parameters
@@ -201,7 +201,8 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     boundary : float
         ``gamma``: weight pulling the grid's outer faces to "outside" (1).
     rtol : float
-        Relative residual of the multigrid solve.
+        Relative residual of the multigrid solve (1e-5 moves the field by < 1e-4 of its unit step:
+        the level set by far less than the grid spacing; measured 4e-5 against 1e-7).
 
     Returns
     -------
