@@ -42,8 +42,8 @@ TEMPLATE_SMOOTHING = 10
 
 #: Marching-cubes vertices per h^2 of surface (measured on spheres: 1.49).
 MC_VERTICES_PER_CELL_AREA = 1.5
-#: Grid cells across the data: for the area estimate, by default, and at most.
-COARSE_CELLS, DEFAULT_CELLS, MAX_CELLS = 32, 80, 128
+#: Grid cells across the data: by default (shape fidelity), and at most (for fine meshes).
+DEFAULT_CELLS, MAX_CELLS = 80, 128
 
 __all__ = ["IndicatorField", "taubin_smooth", "edge_differences", "splat_normals", "indicator_field", "level_set_mesh",
            "implicit_template", "point_areas"]
@@ -392,23 +392,22 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
     from .surface import TriMesh
 
     P = as_points(points, allow_empty=False)
-    if edge_length is not None or target_vertices is not None:
-        # Size the grid for the wanted mesh: marching cubes gives about MC_VERTICES_PER_CELL_AREA
-        # vertices per h^2 of surface, and the surface area comes from a coarse first solve.
-        coarse = indicator_field(P, normals, cells=COARSE_CELLS)
-        V, F = level_set_mesh(coarse, None, relax=0)
+    cells = options.pop("cells", DEFAULT_CELLS)
+    field = indicator_field(P, normals, cells=cells, **options)
+    if (edge_length is not None or target_vertices is not None) and "spacing" not in options:
+        # A fine mesh may need a finer grid than the default: marching cubes gives about
+        # MC_VERTICES_PER_CELL_AREA vertices per h^2 of surface (area from this first field).
+        V, F = level_set_mesh(field, None, relax=0)
         area = TriMesh(V, F).face_areas.sum()
         if edge_length is not None:
             # An equilateral mesh of area A and edge e has about 2 A / (sqrt(3) e^2) vertices.
             target_vertices = max(int(2.0 * area / (np.sqrt(3.0) * as_positive(edge_length, "edge_length") ** 2)), 12)
         extent = float(np.ptp(P, axis=0).max())
         h = np.sqrt(MC_VERTICES_PER_CELL_AREA * area / max(int(target_vertices), 12))
-        # At least DEFAULT_CELLS across (shape fidelity), finer for fine meshes, never finer
-        # than twice the point spacing (every cell near the surface must hold samples).
-        h = min(h, extent / options.pop("cells", DEFAULT_CELLS))
+        # Never finer than twice the point spacing (every cell near the surface must hold samples).
         h = max(h, extent / MAX_CELLS, 2.0 * float(np.sqrt(np.median(point_areas(P)))))
-        options.setdefault("spacing", float(h))
-    field = indicator_field(P, normals, **options)
+        if h < 0.9 * field.spacing:
+            field = indicator_field(P, normals, spacing=float(h), **options)
     V, F = level_set_mesh(field, target_vertices)
     if smooth:
         V = taubin_smooth(V, F, int(smooth))
