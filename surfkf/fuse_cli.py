@@ -27,6 +27,12 @@ __all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
 CHECKPOINT = "checkpoint.npz"
 PREVIEW_FRAMES = 10
 PREVIEW_POINTS = 200_000
+#: The implicit template is low-pass filtered by the filter's own prior at this many smoothing
+#: lengths (surfkf.prior.prior_smoothed): the prior acts on the deformation from the template and
+#: would keep the template's fine-scale error.  Measured (fused chamfer, defaults otherwise):
+#: synthetic blob with 5 % ray outliers 0.080 -> 0.060 mm, bundled example 0.099 -> 0.074,
+#: bunny 0.078 -> 0.092 (1.0: 0.067 / 0.082 / 0.083; 2.0: 0.058 / 0.070 / 0.098).
+TEMPLATE_PRIOR_SMOOTHING = 1.5
 
 
 def add_fuse_parser(sub, add_model_options) -> None:
@@ -198,6 +204,11 @@ def run_fuse(args) -> int:
             s0 = args.sigma if args.sigma is not None else (seq[0].sigma or 0.001)
             template = fit_surface(P0, s0, template, prior=settings.prior, smoothing=settings.smoothing,
                                    outliers=settings.outliers, max_iterations=40).mesh
+        elif kind == "implicit":
+            from .prior import prior_smoothed
+
+            ell = settings.smoothing or template.mean_edge_length
+            template = prior_smoothed(template, TEMPLATE_PRIOR_SMOOTHING * ell, settings.prior)
         fuser = Fuser(template, settings)
         template_seconds = time.perf_counter() - t_tmpl
     if args.save_frames:

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from .errors import InputError
 from .surface import TriMesh
 
-__all__ = ["prior_stiffness", "offset_prior", "smoothness_weight", "PRIORS"]
+__all__ = ["prior_stiffness", "offset_prior", "smoothness_weight", "prior_smoothed", "PRIORS"]
 
 PRIORS = ("membrane", "thin-plate")
 
@@ -66,3 +66,35 @@ def offset_prior(K: sp.csr_matrix, X0: np.ndarray, N: np.ndarray, lam: float, re
     bp = -lam * np.einsum("ij,ij->i", N, KY)
     E0 = 0.5 * lam * float(np.einsum("ij,ij->", Y, KY))
     return Ap, bp, E0
+
+
+def prior_smoothed(mesh: TriMesh, length: float, prior: str = "thin-plate") -> TriMesh:
+    """The mesh low-pass filtered by the prior itself: ``argmin 1/2 |X - X_T|_M^2 + 1/2 ell^(2q) X^T K X``.
+
+    Solves ``(M + ell^(2q) K) X = M X_T`` per coordinate (``M`` the lumped mass matrix, ``K``
+    :func:`prior_stiffness` of order ``q``): features shorter than about ``length`` are damped,
+    longer ones kept.  Used on a template whose fine-scale error the filter's prior (which
+    acts on the deformation *from* the template) would otherwise keep (``docs/kalman.md``).
+
+    Parameters
+    ----------
+    mesh : TriMesh
+    length : float
+        Smoothing length ``ell`` in metres (> 0).
+    prior : {'membrane', 'thin-plate'}
+
+    Returns
+    -------
+    TriMesh
+        Same faces and vertex order, new vertices.
+    """
+    from .solve import MapSolver
+    from .validate import as_positive
+
+    ell = as_positive(length, "length")
+    q = prior_order(prior)
+    M = sp.diags(mesh.vertex_areas)
+    A = (M + ell ** (2 * q) * prior_stiffness(mesh, prior)).tocsr()
+    solver = MapSolver(A, order=q, coordinates=mesh.V, rtol=1e-10)
+    X, _ = solver.solve(M @ mesh.V, x0=mesh.V.copy())
+    return mesh.with_vertices(np.asarray(X))

@@ -128,3 +128,22 @@ def test_implicit_template_on_a_sphere_scan_and_bad_input():
         indicator_field(P, N[:10])
     with pytest.raises(InputError, match="at least 16"):
         indicator_field(P[:5], N[:5])
+
+
+def test_prior_smoothing_keeps_planes_and_damps_roughness():
+    from surfkf.prior import prior_smoothed
+    from surfkf.shapes import grid_patch
+    from surfkf.surface import TriMesh
+
+    V, F = grid_patch(21, 21, size=(1.0, 1.0))
+    tilted = V.copy()
+    tilted[:, 2] = 0.3 * V[:, 0] - 0.2 * V[:, 1] + 0.1  # an affine field: the thin plate's null space
+    S = prior_smoothed(TriMesh(tilted, F), 0.2)
+    assert np.abs(S.V - tilted).max() < 1e-9
+    rng = np.random.default_rng(7)
+    noisy = V.copy()  # the plane z = 0 with rough heights (measured relative to the plane)
+    noisy[:, 2] += 0.01 * rng.normal(size=V.shape[0])
+    R = prior_smoothed(TriMesh(noisy, F), 0.2).V[:, 2]
+    assert np.std(R) < 0.1 * 0.01  # measured 0.07x
+    R2 = prior_smoothed(TriMesh(noisy, F), 0.4).V[:, 2]
+    assert np.std(R2) < np.std(R)  # longer length, stronger damping
