@@ -171,16 +171,24 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
     import numpy as np
 
     from .fit import isolated_points
+    from .metrics import is_closed
     from .normals import scan_normals
     from .templates import make_template, template_kind
 
     P = np.vstack(clouds)
+    kind_in = kind
     kind = template_kind(kind, P, origins, True)
     if kind != "implicit":
         return kind
     N = np.vstack(scan_normals(list(zip(clouds, frames))))
     keep = ~isolated_points(P)  # stray returns would add blobs to the implicit field
-    return make_template("implicit", P[keep], resolution=resolution, normals=N[keep])
+    T = make_template("implicit", P[keep], resolution=resolution, normals=N[keep])
+    if kind_in == "auto" and not is_closed(T.F):
+        # The level set ran into the grid's border: normals not consistently orientable.
+        print("surfkf: warning: the implicit template is not closed (normals could not be oriented "
+              "consistently); using a sphere", file=sys.stderr)
+        return "sphere"
+    return T
 
 
 def _cmd_fit(args) -> int:

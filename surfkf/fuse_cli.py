@@ -71,6 +71,10 @@ def add_fuse_parser(sub, add_model_options) -> None:
                    help="depth frames: project the surface into the image (projective data association, cost "
                         "proportional to the surface) or attach back-projected points to their closest surface "
                         "points [default: projective]")
+    p.add_argument("--template-smoothing", type=_nonneg_float, default=TEMPLATE_PRIOR_SMOOTHING, metavar="LENGTHS",
+                   help="low-pass the implicit template by the prior at this many smoothing lengths before fusing "
+                        "(0: off; less keeps fine detail of clean real scans, more averages noisy ones) "
+                        f"[default: {TEMPLATE_PRIOR_SMOOTHING:g}]")
     p.add_argument("--save-frames", action="store_true", help="write OUTDIR/frames/NNNNNN.ply after every frame")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from OUTDIR/checkpoint.npz (same inputs and settings)")
@@ -129,7 +133,8 @@ def _fingerprint(seq, settings, args) -> str:
     h.update(seq.fingerprint().encode())
     h.update(json.dumps(settings.to_dict(), sort_keys=True, default=str).encode())
     h.update(json.dumps(dict(template=str(args.template), resolution=args.resolution, sigma=args.sigma,
-                             association=getattr(args, "association", "projective")),
+                             association=getattr(args, "association", "projective"),
+                             template_smoothing=getattr(args, "template_smoothing", TEMPLATE_PRIOR_SMOOTHING)),
                         sort_keys=True).encode())
     return h.hexdigest()
 
@@ -153,6 +158,7 @@ def run_fuse(args) -> int:
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
     from .surface import TriMesh
+    from .metrics import is_closed
     from .templates import make_template, template_kind
 
     settings = _settings_from_args(args)
@@ -197,6 +203,13 @@ def run_fuse(args) -> int:
         kind = template_kind(args.template, P0, origins, N0 is not None)
         template_kind_used = str(kind)
         template = make_template(kind, P0, resolution=args.resolution, origins=origins, normals=N0)
+        if kind == "implicit" and args.template == "auto" and not is_closed(template.F):
+            # The level set ran into the grid's border: the normals could not be oriented
+            # consistently (unknown sensors, too little of the object seen).  A sphere is safe.
+            print("surfkf: warning: the implicit template is not closed (normals could not be oriented "
+                  "consistently); using a sphere", file=sys.stderr)
+            kind = template_kind_used = "sphere"
+            template = make_template(kind, P0, resolution=args.resolution, origins=origins)
         if kind in ("sphere", "plane"):
             # A generated sphere or plane is first fitted (robustly) to the first frames, so the
             # filter starts near the data and its rest shape is the object as first seen.  The
@@ -204,11 +217,11 @@ def run_fuse(args) -> int:
             s0 = args.sigma if args.sigma is not None else (seq[0].sigma or 0.001)
             template = fit_surface(P0, s0, template, prior=settings.prior, smoothing=settings.smoothing,
                                    outliers=settings.outliers, max_iterations=40).mesh
-        elif kind == "implicit":
+        elif kind == "implicit" and args.template_smoothing > 0:
             from .prior import prior_smoothed
 
             ell = settings.smoothing or template.mean_edge_length
-            template = prior_smoothed(template, TEMPLATE_PRIOR_SMOOTHING * ell, settings.prior)
+            template = prior_smoothed(template, args.template_smoothing * ell, settings.prior)
         fuser = Fuser(template, settings)
         template_seconds = time.perf_counter() - t_tmpl
     if args.save_frames:
