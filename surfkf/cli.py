@@ -182,11 +182,19 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
         return kind
     N = np.vstack(scan_normals(list(zip(clouds, frames))))
     keep = ~isolated_points(P)  # stray returns would add blobs to the implicit field
-    T = make_template("implicit", P[keep], resolution=resolution, normals=N[keep])
-    if kind_in == "auto" and not is_closed(T.F):
+    try:
+        T = make_template("implicit", P[keep], resolution=resolution, normals=N[keep])
+        why = None if is_closed(T.F) else "it is not closed"
+    except InputError as e:
+        if kind_in != "auto":
+            raise
+        why = str(e)
+    if why is not None:
         # The level set ran into the grid's border: normals not consistently orientable.
-        print("surfkf: warning: the implicit template is not closed (normals could not be oriented "
-              "consistently); using a sphere", file=sys.stderr)
+        if kind_in != "auto":
+            raise InputError(f"template 'implicit': {why} (normals could not be oriented consistently); "
+                             "try --template sphere")
+        print(f"surfkf: warning: the implicit template failed ({why}); using a sphere", file=sys.stderr)
         return "sphere"
     return T
 
@@ -213,7 +221,8 @@ def _cmd_fit(args) -> int:
         frames.append(fr)
         s = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else 0.001)
         sigmas.append(np.full(Pw.shape[0], s))
-        origins.append(fr.origin)
+        if fr.sensor_known and not fr.parallel_view:  # a sensor position, not just a frame origin
+            origins.append(fr.origin)
     if not clouds:
         raise InputError("no points in any input: nothing to fit")
     if dropped:
@@ -224,10 +233,12 @@ def _cmd_fit(args) -> int:
     t0 = time.perf_counter()
     template = args.template
     if template in ("auto", "implicit"):
-        template = _implicit_or_auto_template(template, clouds, frames, np.array(origins), args.resolution)
+        template = _implicit_or_auto_template(template, clouds, frames, np.array(origins) if origins else None,
+                                              args.resolution)
     res = fit_surface(
         P, s, template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
-        measurement=args.measurement or "spring", outliers=args.outliers, origins=np.array(origins),
+        measurement=args.measurement or "spring", outliers=args.outliers,
+        origins=np.array(origins) if origins else None,
         max_iterations=args.max_iterations,
         callback=None if args.quiet else (lambda i, m, st: _log(
             args, f"  iteration {i}: residual RMS {st['residual_rms'] * 1e3:.3f} mm, step {st['step_rms'] * 1e3:.3f} mm")),

@@ -59,7 +59,7 @@ def add_fuse_parser(sub, add_model_options) -> None:
 
     p.add_argument("--process-noise", type=_nonneg_float, default=None, metavar="M_PER_SQRT_S",
                    help="how fast the object may change: standard deviation of its random change per sqrt(second), "
-                        f"metres [default: {STATIC_PROCESS_NOISE:g} with --memory sticky (a static object), the "
+                        f"metres [default: {STATIC_PROCESS_NOISE:g} with --memory sticky (a static object), "
                         "3 x the sensor sigma with rest or a blend (a deforming object); rule of thumb: the largest "
                         "expected speed of the surface along its normal x sqrt(1 s), and at least 3 sigma]")
     p.add_argument("--relax-time", type=_positive_float, default=d.relax_time, metavar="SECONDS",
@@ -116,7 +116,8 @@ def _preview(seq, with_normals: bool = True):
         P, _ = frame_points(fr)
         if P.shape[0]:
             scans.append((P, fr))
-            origins.append(fr.origin)
+            if fr.sensor_known and not fr.parallel_view:  # a sensor position, not just a frame origin
+                origins.append(fr.origin)
     if not scans:
         raise InputError(f"none of the first {min(len(seq), PREVIEW_FRAMES)} frames has points: cannot place a template")
     P = np.vstack([p for p, _ in scans])
@@ -125,7 +126,12 @@ def _preview(seq, with_normals: bool = True):
         keep = np.random.default_rng(0).choice(P.shape[0], PREVIEW_POINTS, replace=False)
         P = P[keep]
         N = None if N is None else N[keep]
-    return P, np.array(origins), N
+    return P, (np.array(origins) if origins else None), N
+
+
+def _signed_volume(mesh) -> float:
+    V, F = mesh.V, mesh.F
+    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
 def _fingerprint(seq, settings, args) -> str:
@@ -202,14 +208,27 @@ def run_fuse(args) -> int:
             P0, N0 = P0[keep], N0[keep]
         kind = template_kind(args.template, P0, origins, N0 is not None)
         template_kind_used = str(kind)
-        template = make_template(kind, P0, resolution=args.resolution, origins=origins, normals=N0)
-        if kind == "implicit" and args.template == "auto" and not is_closed(template.F):
-            # The level set ran into the grid's border: the normals could not be oriented
-            # consistently (unknown sensors, too little of the object seen).  A sphere is safe.
-            print("surfkf: warning: the implicit template is not closed (normals could not be oriented "
-                  "consistently); using a sphere", file=sys.stderr)
+        try:
+            template = make_template(kind, P0, resolution=args.resolution, origins=origins, normals=N0)
+            why = None if kind != "implicit" or is_closed(template.F) else "it is not closed"
+        except InputError as e:
+            if not (kind == "implicit" and args.template == "auto"):
+                raise
+            why = str(e)
+        if why is not None:
+            # The level set ran into the grid's border (normals not consistently orientable:
+            # unknown sensors, too little of the object seen) or could not be built.
+            if args.template != "auto":
+                raise InputError(f"template 'implicit': {why} (normals could not be oriented consistently); "
+                                 "try --template sphere or give sensor poses")
+            print(f"surfkf: warning: the implicit template failed ({why}); using a sphere", file=sys.stderr)
             kind = template_kind_used = "sphere"
             template = make_template(kind, P0, resolution=args.resolution, origins=origins)
+        if kind not in ("implicit", "sphere", "plane") and is_closed(template.F) and _signed_volume(template) < 0:
+            # Projective association culls back faces: a closed template must face outward.
+            print("surfkf: warning: the template's faces are wound inward; fusing with them flipped "
+                  "(vertex order kept)", file=sys.stderr)
+            template = TriMesh(template.V, template.F[:, ::-1].copy())
         if kind in ("sphere", "plane"):
             # A generated sphere or plane is first fitted (robustly) to the first frames, so the
             # filter starts near the data and its rest shape is the object as first seen.  The
@@ -221,7 +240,9 @@ def run_fuse(args) -> int:
             from .prior import prior_smoothed
 
             ell = settings.smoothing or template.mean_edge_length
-            template = prior_smoothed(template, args.template_smoothing * ell, settings.prior)
+            # Always the thin plate: its null space keeps affine shapes, while a membrane low-pass is a
+            # mean-curvature flow that shrinks a closed surface as a whole.
+            template = prior_smoothed(template, args.template_smoothing * ell, "thin-plate")
         fuser = Fuser(template, settings)
         template_seconds = time.perf_counter() - t_tmpl
     if args.save_frames:

@@ -90,8 +90,13 @@ def oriented_normals(points, toward=None, *, k: int = 20) -> np.ndarray:
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     pc.normals = o3d.utility.Vector3dVector(N)
-    pc.orient_normals_consistent_tangent_plane(int(min(k, P.shape[0] - 1)))
-    N = np.asarray(pc.normals).copy()
+    try:
+        pc.orient_normals_consistent_tangent_plane(int(min(k, P.shape[0] - 1)))
+        N = np.asarray(pc.normals).copy()
+    except RuntimeError:
+        # open3d's graph needs a Delaunay triangulation (Qhull), which fails on degenerate input
+        # (e.g. exactly cospherical points): orient away from the centroid instead.
+        N = orient_toward(N, P - P.mean(axis=0))
     if np.einsum("ij,ij->i", N, P - P.mean(axis=0)).sum() < 0:
         N = -N
     return N
@@ -105,8 +110,9 @@ def scan_normals(scans, *, k: int = 20) -> list:
     scans : sequence of (points, frame)
         World-frame points ``(n_i, 3) float64`` and the :class:`surfkf.io.Frame` they came from
         (its ``toward_sensor``).  A frame whose sensor origin lies inside the data's bounding box
-        (e.g. points already in world coordinates with an identity pose) tells nothing about
-        where its sensor was.  Parallel-view frames (Stanford ``.conf``) whose assumed view
+        (e.g. points already in world coordinates with an identity pose), or that says it does
+        not know (``frame.sensor_known`` false: bare point files), tells nothing about where its
+        sensor was.  Parallel-view frames (Stanford ``.conf``) whose assumed view
         direction would make the normals point inward overall are flipped.
 
     Returns
@@ -124,6 +130,8 @@ def scan_normals(scans, *, k: int = 20) -> list:
     for P, fr in scans:
         if getattr(fr, "parallel_view", False):
             known.append(True)
+        elif not getattr(fr, "sensor_known", True):
+            known.append(False)
         else:
             o = np.asarray(fr.origin, float)
             known.append(not bool(np.all((o >= lo) & (o <= hi))))

@@ -277,3 +277,18 @@ def test_fuse_depth_png_sequence_both_associations(tmp_path):
         ch[assoc] = compare_meshes(md.V, md.F, V, F, n_samples=20_000)["chamfer"]
     assert max(ch.values()) < 0.5e-3, ch
     assert abs(ch["projective"] - ch["closest"]) < 0.2e-3, ch
+
+
+def test_fuse_flips_an_inward_wound_template_file(tmp_path):
+    from surfkf.io import write_mesh_ply
+    from surfkf.shapes import icosphere
+
+    V, F = icosphere(2, 0.12)
+    write_mesh_ply(tmp_path / "inward.ply", V, F[:, ::-1].copy())
+    p = run("fuse", EXAMPLE, "-o", tmp_path / "run", "--template", tmp_path / "inward.ply", "--quiet",
+            "--variance", "off", check=0)
+    assert "wound inward" in p.stderr
+    md = read_mesh_data(tmp_path / "run" / "surface.ply")
+    assert np.array_equal(md.V.shape, V.shape) and is_closed(md.F)
+    vol = np.einsum("ij,ij->i", md.V[md.F[:, 0]], np.cross(md.V[md.F[:, 1]], md.V[md.F[:, 2]])).sum() / 6
+    assert vol > 0

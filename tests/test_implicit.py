@@ -104,11 +104,12 @@ def test_taubin_smoothing_keeps_the_shape_and_damps_roughness():
     rng = np.random.default_rng(5)
     V, F = icosphere(4, 1.0)
     noisy = V * (1 + 0.01 * rng.normal(size=(V.shape[0], 1)))
+    before = noisy.copy()
     S = taubin_smooth(noisy, F, 10)
     r = np.linalg.norm(S, axis=1)
     assert np.std(r) < 0.5 * 0.01  # roughness damped (measured 0.37x: white noise has smooth parts too)
     assert abs(np.mean(r) - 1.0) < 0.003  # no shrinking (plain Laplacian smoothing shrinks ~2 %)
-    assert np.array_equal(noisy, V * (1 + 0.0) + (noisy - V))  # input untouched
+    assert np.array_equal(noisy, before)  # input untouched
     assert np.allclose(taubin_smooth(V, F, 0), V)
 
 
@@ -147,3 +148,16 @@ def test_prior_smoothing_keeps_planes_and_damps_roughness():
     assert np.std(R) < 0.1 * 0.01  # measured 0.07x
     R2 = prior_smoothed(TriMesh(noisy, F), 0.4).V[:, 2]
     assert np.std(R2) < np.std(R)  # longer length, stronger damping
+
+
+def test_thin_plate_smoothing_keeps_a_closed_surface_membrane_would_shrink_it():
+    from surfkf.prior import prior_smoothed
+    from surfkf.surface import TriMesh
+
+    V, F = icosphere(4, 0.1)
+    T = TriMesh(V, F)
+    ell = 1.5 * T.mean_edge_length
+    r_tp = np.linalg.norm(prior_smoothed(T, ell, "thin-plate").V, axis=1).mean()
+    r_m = np.linalg.norm(prior_smoothed(T, ell, "membrane").V, axis=1).mean()
+    assert abs(r_tp - 0.1) < 2e-4  # measured 0.07 mm of 100
+    assert 0.1 - r_m > 10 * (0.1 - r_tp)  # the membrane low-pass is a curvature flow

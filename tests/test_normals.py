@@ -57,4 +57,10 @@ def test_scan_normals_with_and_without_known_sensors():
     # propagation, made outward -- still outward on a sphere
     N = scan_normals([(P, _frame([0.0, 0, 0]))])[0]
     assert np.mean(np.einsum("ij,ij->i", N, X) > 0) > 0.99
+    # a bare world-frame file: identity pose, no sensor -- even with the origin outside the data
+    bare = _frame([0.0, 0, 0])
+    bare = Frame(0, 0.0, bare.pose, 0.001, "points", None, sensor_known=False)
+    Ps = P * (1 + 1e-4 * rng.normal(size=(P.shape[0], 1))) + [0.0, 0.5, 0.0]  # real data are not cospherical
+    N = scan_normals([(Ps, bare)])[0]
+    assert np.mean(np.einsum("ij,ij->i", N, X) > 0) > 0.99
     assert scan_normals([]) == []

@@ -92,6 +92,10 @@ class Frame:
         The scanner looks along the sensor frame's -z axis from far away (Stanford ``.conf``
         scans: Cyberware range images), so the direction toward the sensor is the pose's +z
         axis for every point, not the direction to the pose translation.
+    sensor_known : bool
+        Whether the pose says where the sensor was (manifests, depth frames, ``.conf``); bare
+        point files and folders of them have an identity pose that only means "already in
+        world coordinates".
     """
 
     index: int
@@ -104,6 +108,7 @@ class Frame:
     depth_scale: float | None = None
     origin_note: str = ""
     parallel_view: bool = False
+    sensor_known: bool = True
 
     def toward_sensor(self, points) -> np.ndarray:
         """Unit vectors ``(n, 3) float64`` from world-frame ``points`` toward the sensor.
@@ -304,6 +309,7 @@ class _Spec:
     intrinsics: Intrinsics | None = None
     depth_scale: float | None = None
     parallel_view: bool = False
+    sensor_known: bool = True
 
 
 def load_sequence(inputs, *, default_sigma: float | None = None) -> Sequence:
@@ -355,7 +361,7 @@ def load_sequence(inputs, *, default_sigma: float | None = None) -> Sequence:
             specs += [_Spec("points", s, T, None, None, f"{p}: scan {i} ({s.name})", parallel_view=True)
                       for i, (s, T) in enumerate(read_stanford_conf(p))]
         elif suffix(p) in POINT_EXTENSIONS:
-            specs.append(_Spec("points", p, np.eye(4), None, None, str(p)))
+            specs.append(_Spec("points", p, np.eye(4), None, None, str(p), sensor_known=False))
         else:
             raise FormatError(
                 f"{p}: unsupported input extension {p.suffix or '(none)'!r}; expected a folder, .json, .conf "
@@ -375,7 +381,7 @@ def load_sequence(inputs, *, default_sigma: float | None = None) -> Sequence:
         pose = np.array(s.pose, dtype=np.float64)
         pose.setflags(write=False)  # frames are shared, immutable descriptions
         frames.append(Frame(i, t, pose, s.sigma if s.sigma is not None else dsig, s.kind, s.source,
-                            s.intrinsics, s.depth_scale, s.where, s.parallel_view))
+                            s.intrinsics, s.depth_scale, s.where, s.parallel_view, s.sensor_known))
     return Sequence(frames, [Path(x) for x in inputs])
 
 
@@ -399,7 +405,7 @@ def _folder_specs(d: Path) -> list[_Spec]:
     if not files:
         raise InputError(f"{d}: folder holds no point-cloud files ({', '.join(POINT_EXTENSIONS)})")
     files.sort(key=lambda c: natural_key(c.name))
-    return [_Spec("points", c, np.eye(4), None, None, str(c)) for c in files]
+    return [_Spec("points", c, np.eye(4), None, None, str(c), sensor_known=False) for c in files]
 
 
 def _type_name(v) -> str:
