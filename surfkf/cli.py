@@ -172,15 +172,21 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
 
     from .fit import isolated_points
     from .metrics import is_closed
-    from .normals import scan_normals
-    from .templates import make_template, template_kind
+    from .fuse_cli import PREVIEW_POINTS
+    from .normals import scan_normals, subsample_scans
+    from .templates import _target_vertices, make_template, template_kind
 
     P = np.vstack(clouds)
     kind_in = kind
     kind = template_kind(kind, P, origins, True)
     if kind != "implicit":
         return kind
-    N = np.vstack(scan_normals(list(zip(clouds, frames))))
+    # The template needs no more points than fuse's preview; normals are per scan, so subsample per scan.
+    if resolution is None:  # the resolution follows all the data, not the subsample
+        resolution = _target_vertices(P.shape[0], None)
+    scans = subsample_scans(list(zip(clouds, frames)), PREVIEW_POINTS)
+    P = np.vstack([p for p, _ in scans])
+    N = np.vstack(scan_normals(scans))
     keep = ~isolated_points(P)  # stray returns would add blobs to the implicit field
     try:
         T = make_template("implicit", P[keep], resolution=resolution, normals=N[keep])

@@ -109,7 +109,7 @@ def _preview(seq, with_normals: bool = True):
     Places and sizes the template; the normals (each scan's oriented toward its sensor, see
     :func:`surfkf.normals.scan_normals`) let ``auto`` build the implicit template.
     """
-    from .normals import scan_normals
+    from .normals import scan_normals, subsample_scans
 
     scans, origins = [], []
     for fr in seq[:PREVIEW_FRAMES]:
@@ -120,12 +120,9 @@ def _preview(seq, with_normals: bool = True):
                 origins.append(fr.origin)
     if not scans:
         raise InputError(f"none of the first {min(len(seq), PREVIEW_FRAMES)} frames has points: cannot place a template")
+    scans = subsample_scans(scans, PREVIEW_POINTS)
     P = np.vstack([p for p, _ in scans])
     N = np.vstack(scan_normals(scans)) if with_normals and P.shape[0] >= 32 else None
-    if P.shape[0] > PREVIEW_POINTS:
-        keep = np.random.default_rng(0).choice(P.shape[0], PREVIEW_POINTS, replace=False)
-        P = P[keep]
-        N = None if N is None else N[keep]
     return P, (np.array(origins) if origins else None), N
 
 

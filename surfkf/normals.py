@@ -12,7 +12,7 @@ import numpy as np
 from .errors import InputError
 from .validate import as_points
 
-__all__ = ["estimate_normals", "orient_toward", "oriented_normals", "scan_normals"]
+__all__ = ["estimate_normals", "orient_toward", "oriented_normals", "scan_normals", "subsample_scans"]
 
 
 def estimate_normals(points, k: int = 20) -> np.ndarray:
@@ -150,4 +150,31 @@ def scan_normals(scans, *, k: int = 20) -> list:
     for P, _ in scans:
         out.append(N[i:i + P.shape[0]])
         i += P.shape[0]
+    return out
+
+
+def subsample_scans(scans, max_points: int, seed: int = 0) -> list:
+    """The same fraction of every scan, at random (fixed ``seed``), so all hold ``<= max_points``.
+
+    Parameters
+    ----------
+    scans : sequence of (points, frame)
+    max_points : int
+
+    Returns
+    -------
+    list of (points, frame)
+        Scans unchanged when they already fit; each scan's kept points in their original order.
+    """
+    scans = list(scans)
+    total = sum(int(np.asarray(P).shape[0]) for P, _ in scans)
+    if total <= int(max_points):
+        return scans
+    rng = np.random.default_rng(seed)
+    frac = int(max_points) / total
+    out = []
+    for P, fr in scans:
+        n = int(np.asarray(P).shape[0])
+        keep = np.sort(rng.choice(n, int(np.floor(frac * n)), replace=False))
+        out.append((np.asarray(P)[keep], fr))
     return out
