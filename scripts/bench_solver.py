@@ -242,26 +242,24 @@ def hierarchy_nbytes(solver: MapSolver) -> int:
     return total
 
 
-def rss_bytes() -> int:
+def _proc_kib(path: str, key: str, default: int) -> int:
+    """Bytes of a ``key: N kB`` line of a /proc file (``default`` where /proc is absent)."""
     try:
-        with open("/proc/self/status") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(key):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
-    return 0
+    return default
+
+
+def rss_bytes() -> int:
+    return _proc_kib("/proc/self/status", "VmRSS:", 0)
 
 
 def mem_available() -> int:
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 1 << 62
+    return _proc_kib("/proc/meminfo", "MemAvailable:", 1 << 62)
 
 
 def blas_threads(prefix: str, n: int):

@@ -46,7 +46,7 @@ def main(argv=None) -> int:
 
     from surfkf.io import read_mesh, read_mesh_data, write_png
     from surfkf.metrics import compare_meshes, signed_distances
-    from surfkf.render import render_scalar_png
+    from surfkf.render import render_scalar_figure
 
     surf = args.outdir / "surface.ply"
     if not surf.exists():
@@ -62,14 +62,7 @@ def main(argv=None) -> int:
     r = args.error_range * 1e-3
 
     def strip(name, values, **opt):
-        from PIL import Image
-
-        parts = []
-        for k, v in enumerate(views):
-            p = figdir / f".{name}_{k}.png"
-            render_scalar_png(p, md.V, md.F, values, view=v, size=size, up=args.up, **opt)
-            parts.append(np.asarray(Image.open(p).convert("RGB")))
-            p.unlink()
+        parts = [render_scalar_figure(md.V, md.F, values, view=v, size=size, up=args.up, **opt) for v in views]
         write_png(figdir / f"{name}.png", np.concatenate(parts, axis=1))
         return figdir / f"{name}.png"
 

@@ -171,10 +171,9 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
     import numpy as np
 
     from .fit import isolated_points
-    from .metrics import is_closed
     from .fuse_cli import PREVIEW_POINTS
     from .normals import scan_normals, subsample_scans
-    from .templates import _target_vertices, make_template, template_kind
+    from .templates import _target_vertices, implicit_or_sphere, template_kind
 
     P = np.vstack(clouds)
     kind_in = kind
@@ -188,20 +187,9 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
     P = np.vstack([p for p, _ in scans])
     N = np.vstack(scan_normals(scans))
     keep = ~isolated_points(P)  # stray returns would add blobs to the implicit field
-    try:
-        T = make_template("implicit", P[keep], resolution=resolution, normals=N[keep])
-        why = None if is_closed(T.F) else "it is not closed"
-    except InputError as e:
-        if kind_in != "auto":
-            raise
-        why = str(e)
-    if why is not None:
-        # The level set ran into the grid's border: normals not consistently orientable.
-        if kind_in != "auto":
-            raise InputError(f"template 'implicit': {why} (normals could not be oriented consistently); "
-                             "try --template sphere")
-        print(f"surfkf: warning: the implicit template failed ({why}); using a sphere", file=sys.stderr)
-        return "sphere"
+    _, T, problem = implicit_or_sphere(kind_in, P[keep], N[keep], resolution=resolution)
+    if problem:
+        print(f"surfkf: warning: the implicit template failed ({problem}); using a sphere", file=sys.stderr)
     return T
 
 
@@ -227,8 +215,8 @@ def _cmd_fit(args) -> int:
         frames.append(fr)
         s = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else 0.001)
         sigmas.append(np.full(Pw.shape[0], s))
-        if fr.sensor_known and not fr.parallel_view:  # a sensor position, not just a frame origin
-            origins.append(fr.origin)
+        if fr.sensor_position is not None:
+            origins.append(fr.sensor_position)
     if not clouds:
         raise InputError("no points in any input: nothing to fit")
     if dropped:

@@ -27,11 +27,12 @@ __all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
 CHECKPOINT = "checkpoint.npz"
 PREVIEW_FRAMES = 10
 PREVIEW_POINTS = 200_000
-#: The implicit template is low-pass filtered by the filter's own prior at this many smoothing
+#: The implicit template is low-pass filtered by a thin-plate prior at this many smoothing
 #: lengths (surfkf.prior.prior_smoothed): the prior acts on the deformation from the template and
 #: would keep the template's fine-scale error.  Measured (fused chamfer, defaults otherwise):
-#: synthetic blob with 5 % ray outliers 0.080 -> 0.060 mm, bundled example 0.099 -> 0.074,
-#: bunny 0.078 -> 0.092 (1.0: 0.067 / 0.082 / 0.083; 2.0: 0.058 / 0.070 / 0.098).
+#: synthetic blob with 5 % ray outliers 0.080 -> 0.060 mm, bundled example 0.099 -> 0.073,
+#: bunny 0.078 -> 0.093 (surfkf fuse; in a script, 1.0: 0.067 / 0.082 / 0.083;
+#: 2.0: 0.058 / 0.070 / 0.098).
 TEMPLATE_PRIOR_SMOOTHING = 1.5
 
 
@@ -72,7 +73,7 @@ def add_fuse_parser(sub, add_model_options) -> None:
                         "proportional to the surface) or attach back-projected points to their closest surface "
                         "points [default: projective]")
     p.add_argument("--template-smoothing", type=_nonneg_float, default=TEMPLATE_PRIOR_SMOOTHING, metavar="LENGTHS",
-                   help="low-pass the implicit template by the prior at this many smoothing lengths before fusing "
+                   help="low-pass the implicit template by a thin-plate prior at this many smoothing lengths before fusing "
                         "(0: off; less keeps fine detail of clean real scans, more averages noisy ones) "
                         f"[default: {TEMPLATE_PRIOR_SMOOTHING:g}]")
     p.add_argument("--save-frames", action="store_true", help="write OUTDIR/frames/NNNNNN.ply after every frame")
@@ -116,19 +117,14 @@ def _preview(seq, with_normals: bool = True):
         P, _ = frame_points(fr)
         if P.shape[0]:
             scans.append((P, fr))
-            if fr.sensor_known and not fr.parallel_view:  # a sensor position, not just a frame origin
-                origins.append(fr.origin)
+            if fr.sensor_position is not None:
+                origins.append(fr.sensor_position)
     if not scans:
         raise InputError(f"none of the first {min(len(seq), PREVIEW_FRAMES)} frames has points: cannot place a template")
     scans = subsample_scans(scans, PREVIEW_POINTS)
     P = np.vstack([p for p, _ in scans])
     N = np.vstack(scan_normals(scans)) if with_normals and P.shape[0] >= 32 else None
     return P, (np.array(origins) if origins else None), N
-
-
-def _signed_volume(mesh) -> float:
-    V, F = mesh.V, mesh.F
-    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
 def _fingerprint(seq, settings, args) -> str:
@@ -160,9 +156,10 @@ def run_fuse(args) -> int:
     from .fit import fit_surface
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
-    from .surface import TriMesh
+    from .mesh_energy import enclosed_volume
     from .metrics import is_closed
-    from .templates import make_template, template_kind
+    from .surface import TriMesh
+    from .templates import implicit_or_sphere, make_template, template_kind
 
     settings = _settings_from_args(args)
     if args.checkpoint_every < 1:
@@ -205,23 +202,15 @@ def run_fuse(args) -> int:
             P0, N0 = P0[keep], N0[keep]
         kind = template_kind(args.template, P0, origins, N0 is not None)
         template_kind_used = str(kind)
-        try:
-            template = make_template(kind, P0, resolution=args.resolution, origins=origins, normals=N0)
-            why = None if kind != "implicit" or is_closed(template.F) else "it is not closed"
-        except InputError as e:
-            if not (kind == "implicit" and args.template == "auto"):
-                raise
-            why = str(e)
-        if why is not None:
-            # The level set ran into the grid's border (normals not consistently orientable:
-            # unknown sensors, too little of the object seen) or could not be built.
-            if args.template != "auto":
-                raise InputError(f"template 'implicit': {why} (normals could not be oriented consistently); "
-                                 "try --template sphere or give sensor poses")
-            print(f"surfkf: warning: the implicit template failed ({why}); using a sphere", file=sys.stderr)
-            kind = template_kind_used = "sphere"
+        if kind == "implicit":
+            kind, template, problem = implicit_or_sphere(args.template, P0, N0, resolution=args.resolution)
+            template_kind_used = kind
+            if problem:
+                print(f"surfkf: warning: the implicit template failed ({problem}); using a sphere", file=sys.stderr)
+        else:
             template = make_template(kind, P0, resolution=args.resolution, origins=origins)
-        if kind not in ("implicit", "sphere", "plane") and is_closed(template.F) and _signed_volume(template) < 0:
+        if (kind not in ("implicit", "sphere", "plane") and is_closed(template.F)
+                and enclosed_volume(template.V, template.F) < 0):
             # Projective association culls back faces: a closed template must face outward.
             print("surfkf: warning: the template's faces are wound inward; fusing with them flipped "
                   "(vertex order kept)", file=sys.stderr)

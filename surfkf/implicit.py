@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .mesh_energy import enclosed_volume
 from .validate import as_points, as_positive
 
 #: Taubin iterations applied to the level-set template (measured: bunny fused chamfer 0.077 mm
@@ -359,9 +360,7 @@ def level_set_mesh(field: IndicatorField, target_vertices: int | None = None, *,
     if F.shape[0] == 0:
         raise InputError("implicit template: the level set is empty (are the normals oriented?)")
     V, F = _largest_component(V, F)
-    # Outward: positive enclosed volume.
-    vol6 = np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum()
-    if vol6 < 0:
+    if enclosed_volume(V, F) < 0:  # outward: positive enclosed volume
         F = F[:, ::-1].copy()
     if relax:
         V = _relax(V, F, field, int(relax))

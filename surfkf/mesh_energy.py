@@ -40,6 +40,7 @@ from .validate import as_faces, as_vertices
 
 __all__ = [
     "face_areas",
+    "enclosed_volume",
     "face_normals",
     "vertex_normals",
     "boundary_edges",
@@ -306,6 +307,20 @@ def face_areas(V, F) -> np.ndarray:
         Face areas; 0 for degenerate faces (see module notes).
     """
     return _Geometry(*_mesh(V, F)).area
+
+
+def enclosed_volume(V, F) -> float:
+    """Signed volume enclosed by a closed mesh (divergence theorem: ``sum_f v0 . (v1 x v2) / 6``).
+
+    Positive when the faces are wound counter-clockwise seen from outside (outward normals).
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+    """
+    V, F = _mesh(V, F)
+    return float(np.einsum("ij,ij->i", V[F[:, 0]], _cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6.0)
 
 
 def face_normals(V, F) -> np.ndarray:

@@ -128,16 +128,12 @@ def scan_normals(scans, *, k: int = 20) -> list:
     lo, hi = allP.min(axis=0), allP.max(axis=0)
     known = []
     for P, fr in scans:
-        if getattr(fr, "parallel_view", False):
-            known.append(True)
-        elif not getattr(fr, "sensor_known", True):
-            known.append(False)
-        else:
-            o = np.asarray(fr.origin, float)
-            known.append(not bool(np.all((o >= lo) & (o <= hi))))
+        o = fr.sensor_position
+        # a sensor position inside the data is no position (points already in world coordinates)
+        known.append(fr.parallel_view or (o is not None and not bool(np.all((o >= lo) & (o <= hi)))))
     if all(known):
         out = [oriented_normals(P, fr.toward_sensor(P), k=k) for P, fr in scans]
-        if any(getattr(fr, "parallel_view", False) for _, fr in scans):
+        if any(fr.parallel_view for _, fr in scans):
             # A parallel-view convention (sensor along +z of the scan frame) is an assumption
             # about the file format: if it makes the normals point inward overall, the scanner
             # looked the other way -- flip (outward majority about the centroid).

@@ -14,7 +14,7 @@ import numpy as np
 from .errors import InputError
 from .validate import as_faces, as_vertices
 
-__all__ = ["render_scalar", "render_scalar_png"]
+__all__ = ["render_scalar", "render_scalar_figure", "render_scalar_png"]
 
 
 def _camera(V, view, width, height, fov_deg):
@@ -35,6 +35,15 @@ def _camera(V, view, width, height, fov_deg):
     D = fwd[None, None] * f + u[..., None] * right - v[..., None] * up
     D /= np.linalg.norm(D, axis=2, keepdims=True)
     return eye, D
+
+
+def _value_range(values, vmin, vmax) -> tuple[float, float]:
+    """The colour range: given bounds, else the 2nd-98th percentile of the finite values."""
+    q = np.asarray(values, dtype=np.float64)
+    finite = q[np.isfinite(q)]
+    lo = float(vmin) if vmin is not None else (float(np.percentile(finite, 2)) if finite.size else 0.0)
+    hi = float(vmax) if vmax is not None else (float(np.percentile(finite, 98)) if finite.size else 1.0)
+    return lo, (hi if hi > lo else lo + 1e-12)
 
 
 def render_scalar(V, F, values, *, view=(20.0, -60.0), size=(640, 480), cmap: str = "viridis", vmin=None,
@@ -71,11 +80,7 @@ def render_scalar(V, F, values, *, view=(20.0, -60.0), size=(640, 480), cmap: st
     # Render in a frame whose z is the requested up axis.
     perm = {"z": [0, 1, 2], "y": [2, 0, 1], "x": [1, 2, 0]}[up]
     W = V[:, perm]
-    finite = q[np.isfinite(q)]
-    lo = float(np.percentile(finite, 2)) if vmin is None and finite.size else (0.0 if vmin is None else float(vmin))
-    hi = float(np.percentile(finite, 98)) if vmax is None and finite.size else (1.0 if vmax is None else float(vmax))
-    if not hi > lo:
-        hi = lo + 1e-12
+    lo, hi = _value_range(q, vmin, vmax)
     eye, D = _camera(W, view, width, height, fov_deg)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(W.astype(np.float32), F.astype(np.uint32))
@@ -117,14 +122,12 @@ def _colorbar(height, cmap, lo, hi, label, scale):
     return np.asarray(im)
 
 
-def render_scalar_png(path, V, F, values, *, label: str = "", scale: float = 1.0, title: str | None = None,
-                      **options) -> str:
-    """Write :func:`render_scalar`'s picture with a colorbar (and optional title) as a PNG.
+def render_scalar_figure(V, F, values, *, label: str = "", scale: float = 1.0, title: str | None = None,
+                         **options) -> np.ndarray:
+    """:func:`render_scalar`'s picture with a colorbar beside it (and an optional title).
 
     Parameters
     ----------
-    path : str or os.PathLike
-        Output ``.png`` (written atomically).
     V, F, values
         As in :func:`render_scalar`.
     label : str
@@ -135,23 +138,26 @@ def render_scalar_png(path, V, F, values, *, label: str = "", scale: float = 1.0
         Text drawn at the top left.
     **options
         ``view``, ``size``, ``cmap``, ``vmin``, ``vmax``, ``up``, ``fov_deg`` of :func:`render_scalar`.
+
+    Returns
+    -------
+    (height, width + 150, 3) uint8
     """
     from PIL import Image, ImageDraw
 
-    from .io import write_png
-
     img = render_scalar(V, F, values, **options)
-    q = np.asarray(values, dtype=np.float64)
-    finite = q[np.isfinite(q)]
-    lo = options.get("vmin")
-    hi = options.get("vmax")
-    lo = float(np.percentile(finite, 2)) if lo is None and finite.size else float(lo or 0.0)
-    hi = float(np.percentile(finite, 98)) if hi is None and finite.size else float(hi if hi is not None else 1.0)
-    bar = _colorbar(img.shape[0], options.get("cmap", "viridis"), lo, hi, label, scale)
-    out = np.concatenate([img, bar], axis=1)
+    lo, hi = _value_range(values, options.get("vmin"), options.get("vmax"))
+    out = np.concatenate([img, _colorbar(img.shape[0], options.get("cmap", "viridis"), lo, hi, label, scale)], axis=1)
     if title:
         im = Image.fromarray(out)
         ImageDraw.Draw(im).text((8, 6), title, fill=(0, 0, 0))
         out = np.asarray(im)
-    write_png(path, out)
+    return out
+
+
+def render_scalar_png(path, V, F, values, **options) -> str:
+    """Write :func:`render_scalar_figure` as a PNG (atomically) and return ``path`` as a string."""
+    from .io import write_png
+
+    write_png(path, render_scalar_figure(V, F, values, **options))
     return str(path)

@@ -22,7 +22,7 @@ from .shapes import grid_patch, icosphere
 from .surface import TriMesh
 from .validate import as_points
 
-__all__ = ["make_template", "sphere_template", "plane_template", "implicit_surface_template", "template_kind", "icosphere",
+__all__ = ["make_template", "sphere_template", "plane_template", "implicit_surface_template", "implicit_or_sphere", "template_kind", "icosphere",
            "surrounds"]
 
 #: Default data points per template vertex when the resolution follows the data.
@@ -152,6 +152,52 @@ def implicit_surface_template(points, normals, resolution=None) -> TriMesh:
     if target < 0:
         return implicit_template(P, normals, edge_length=float(resolution))
     return implicit_template(P, normals, target)
+
+
+def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=None):
+    """The implicit template, or -- when ``requested`` is ``'auto'`` -- a sphere if it fails.
+
+    The implicit template fails when its level set is not closed (it ran into the grid's border:
+    the normals could not be oriented consistently, e.g. unknown sensors or too little of the
+    object seen) or cannot be built at all.
+
+    Parameters
+    ----------
+    requested : {'auto', 'implicit'}
+        What the user asked for; with ``'implicit'`` a failure raises.
+    points : (n, 3) float64
+    normals : (n, 3) float64
+        Oriented outward (toward the sensors).
+    resolution, origins
+        As in :func:`make_template`.
+
+    Returns
+    -------
+    kind : {'implicit', 'sphere'}
+    template : TriMesh
+    problem : str or None
+        Why the implicit template was given up (for a warning), else None.
+
+    Raises
+    ------
+    InputError
+        ``requested == 'implicit'`` and the template failed.
+    """
+    from .metrics import is_closed
+
+    try:
+        T = implicit_surface_template(points, normals, resolution)
+        problem = None if is_closed(T.F) else "it is not closed"
+    except InputError as e:
+        if requested != "auto":
+            raise
+        problem = str(e)
+    if problem is None:
+        return "implicit", T, None
+    if requested != "auto":
+        raise InputError(f"template 'implicit': {problem} (normals could not be oriented consistently); "
+                         "try --template sphere or give sensor poses")
+    return "sphere", sphere_template(points, resolution), problem
 
 
 def template_kind(kind, points, origins=None, have_normals: bool = False):

@@ -128,6 +128,13 @@ class Frame:
         return self.pose[:3, 3].copy()
 
     @property
+    def sensor_position(self) -> np.ndarray | None:
+        """Where the sensor was, ``(3,) float64``, or None when the pose does not say (bare point
+        files: ``sensor_known`` false; parallel-view scanners: the translation is only the scan
+        frame's origin)."""
+        return self.origin if self.sensor_known and not self.parallel_view else None
+
+    @property
     def is_empty(self) -> bool:
         """True for a declared-empty frame (``"points": null``); files may still turn out empty."""
         return self.source is None
