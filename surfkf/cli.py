@@ -10,12 +10,14 @@ atomically, so a failed run never damages earlier results.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import signal
 import sys
 import time
 from pathlib import Path
 
-from .errors import InputError, SurfkfError
+from .errors import InputError, Interrupted, SurfkfError
 
 __all__ = ["main", "build_parser"]
 
@@ -252,21 +254,40 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _raise_interrupted(signum, _frame):
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def _interrupts_raise():
+    """SIGINT and SIGTERM raise :class:`~surfkf.errors.Interrupted` while the command runs."""
+    try:
+        old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread: leave the handlers alone
+        old = {}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def main(argv=None) -> int:
     """Entry point of the ``surfkf`` console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = os.environ.get("SURFKF_DEBUG") == "1"
     try:
-        return int(args.func(args) or 0)
+        with _interrupts_raise():
+            return int(args.func(args) or 0)
+    except (Interrupted, KeyboardInterrupt):
+        print("surfkf: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except SurfkfError as exc:
         if debug:
             raise
         print(f"surfkf: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("surfkf: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
     except MemoryError:
         print("surfkf: error: out of memory (try a lower --resolution)", file=sys.stderr)
         return EXIT_USAGE

@@ -8,6 +8,7 @@ expects ``ValueError`` or ``FileNotFoundError`` keeps working.
 from __future__ import annotations
 
 __all__ = [
+    "Interrupted",
     "SurfkfError",
     "InputError",
     "FormatError",
@@ -39,3 +40,17 @@ class ConvergenceError(SurfkfError, RuntimeError):
 
 class ResumeError(SurfkfError):
     """A run cannot be resumed (no checkpoint, or inputs/settings differ from the checkpoint)."""
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived while the command line ran (raised by its own signal handlers).
+
+    Not a ``KeyboardInterrupt``: CPython remembers a ``KeyboardInterrupt`` that passed through
+    any ``exec``/``eval`` of a string (e.g. a dataclass being created when the signal landed) and
+    then exits by re-raising SIGINT, even after the CLI caught it and chose exit code 130.
+    A ``BaseException`` so that no ``except Exception`` on the way swallows it.
+    """
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = int(signum)

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import signal
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, ResumeError
+from .errors import InputError, Interrupted, ResumeError
 
 __all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
 
@@ -147,10 +146,6 @@ def _write_surface(path: Path, fuser, variance_method: str) -> None:
     write_mesh_ply(path, fuser.vertices(), fuser.template.F, props)
 
 
-class _Terminate(Exception):
-    pass
-
-
 def run_fuse(args) -> int:
     from .cli import Progress, _log
     from .fit import fit_surface
@@ -240,50 +235,43 @@ def run_fuse(args) -> int:
         save_checkpoint(ckpt, arrays, dict(fingerprint=fp, frames=rows, n_dropped_nonfinite=dropped_total,
                                            template_kind=template_kind_used))
 
-    def on_term(signum, _frame):
-        raise _Terminate(signum)
-
-    old = signal.signal(signal.SIGTERM, on_term)
     bar = Progress(len(seq), "fusing", quiet=args.quiet)
     last_ckpt = time.perf_counter()
     default_sigma = args.sigma if args.sigma is not None else 0.001
     warned = False
     try:
-        try:
-            for i in range(fuser.frames_done, len(seq)):
-                fr = seq[i]
-                sigma = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else default_sigma)
-                if fr.kind == "depth" and args.association == "projective":
-                    # Project the surface into the image instead of searching neighbours: work
-                    # proportional to the surface, not the frame's pixels (PNG depth is finite).
-                    st = fuser.step_depth(fr.depth_image(), fr.intrinsics, fr.pose, sigma, fr.time, index=i)
-                    nd = 0
-                else:
-                    P, nd = frame_points(fr)
-                    st = fuser.step(P, sigma, fr.time, index=i)
-                if nd:
-                    dropped_total += nd
-                    if not warned:
-                        print(f"surfkf: warning: {fr.source}: dropped {nd} points with NaN/inf coordinates "
-                              "(counted in report.json; further drops are not reported here)", file=sys.stderr)
-                        warned = True
-                row = dict(st.__dict__)
-                row["n_dropped_nonfinite"] = nd
-                rows.append(row)
-                if args.save_frames:
-                    _write_surface(outdir / "frames" / f"{i:06d}.ply", fuser, args.variance)
-                bar.update(i + 1, f"res {st.residual_rms * 1e3:.2f} mm" if st.points_in else "no data")
-                if (i + 1) % args.checkpoint_every == 0 or time.perf_counter() - last_ckpt > 30:
-                    checkpoint()
-                    last_ckpt = time.perf_counter()
-        except (KeyboardInterrupt, _Terminate):
-            bar.close()
-            checkpoint()
-            print(f"surfkf: interrupted after frame {fuser.frames_done - 1}; checkpoint written, continue with "
-                  "--resume", file=sys.stderr)
-            return 130
-    finally:
-        signal.signal(signal.SIGTERM, old)
+        for i in range(fuser.frames_done, len(seq)):
+            fr = seq[i]
+            sigma = args.sigma if args.sigma is not None else (fr.sigma if fr.sigma is not None else default_sigma)
+            if fr.kind == "depth" and args.association == "projective":
+                # Project the surface into the image instead of searching neighbours: work
+                # proportional to the surface, not the frame's pixels (PNG depth is finite).
+                st = fuser.step_depth(fr.depth_image(), fr.intrinsics, fr.pose, sigma, fr.time, index=i)
+                nd = 0
+            else:
+                P, nd = frame_points(fr)
+                st = fuser.step(P, sigma, fr.time, index=i)
+            if nd:
+                dropped_total += nd
+                if not warned:
+                    print(f"surfkf: warning: {fr.source}: dropped {nd} points with NaN/inf coordinates "
+                          "(counted in report.json; further drops are not reported here)", file=sys.stderr)
+                    warned = True
+            row = dict(st.__dict__)
+            row["n_dropped_nonfinite"] = nd
+            rows.append(row)
+            if args.save_frames:
+                _write_surface(outdir / "frames" / f"{i:06d}.ply", fuser, args.variance)
+            bar.update(i + 1, f"res {st.residual_rms * 1e3:.2f} mm" if st.points_in else "no data")
+            if (i + 1) % args.checkpoint_every == 0 or time.perf_counter() - last_ckpt > 30:
+                checkpoint()
+                last_ckpt = time.perf_counter()
+    except (KeyboardInterrupt, Interrupted):
+        bar.close()
+        checkpoint()
+        print(f"surfkf: interrupted after frame {fuser.frames_done - 1}; checkpoint written, continue with "
+              "--resume", file=sys.stderr)
+        return 130
     bar.close()
     _write_surface(outdir / "surface.ply", fuser, args.variance)
     checkpoint()

@@ -4,9 +4,11 @@ resume after SIGKILL, and the rest/sticky memory behaviours with default setting
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -292,3 +294,30 @@ def test_fuse_flips_an_inward_wound_template_file(tmp_path):
     assert np.array_equal(md.V.shape, V.shape) and is_closed(md.F)
     vol = np.einsum("ij,ij->i", md.V[md.F[:, 0]], np.cross(md.V[md.F[:, 1]], md.V[md.F[:, 2]])).sum() / 6
     assert vol > 0
+
+
+def test_interrupt_inside_exec_of_a_string_still_exits_130(tmp_path):
+    # CPython re-raises SIGINT at exit after a KeyboardInterrupt passed through exec/eval of a
+    # string (dataclass creation, namedtuple), even when caught: the CLI must not use KeyboardInterrupt.
+    code = textwrap.dedent("""
+        import argparse, sys
+        import surfkf.cli as cli
+
+        def busy(args):
+            exec("import os, signal\\nos.kill(os.getpid(), signal.SIGINT)\\nfor _ in range(10**7): pass")
+            return 0
+
+        class P(argparse.ArgumentParser):
+            def parse_args(self, argv=None):
+                return argparse.Namespace(func=busy)
+
+        cli.build_parser = lambda: P()
+        sys.exit(cli.main([]))
+    """)
+    (tmp_path / "busy_cli.py").write_text(code)
+    # run with -m, as ``python -m surfkf`` is: that path ends in Py_RunMain, which checks the flag
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, "-m", "busy_cli"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 130, (proc.returncode, proc.stderr)
+    assert "interrupted" in proc.stderr
