@@ -69,6 +69,26 @@ GATE_SIGMAS = 20.0
 GATE_EDGES = 4.0
 
 
+def _blas_single_thread(method):
+    """Run a frame with one BLAS thread.
+
+    A frame is sparse mat-vecs, Gauss-Seidel sweeps and vector operations on ``n`` values;
+    OpenBLAS threads for the few dense calls among them (dot products, small factorizations)
+    then spin and take the CPU from the single-threaded rest: 25 % of a 40k-vertex depth frame
+    on 2 cores (``scripts/bench_fuse_speed.py``).  threadpoolctl restores the setting on exit.
+    """
+    from functools import wraps
+
+    @wraps(method)
+    def wrapper(*args, **kwargs):
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            return method(*args, **kwargs)
+
+    return wrapper
+
+
 @dataclass
 class FuseSettings:
     """Settings of :class:`Fuser` (all have defaults that work on ordinary registered scans).
@@ -101,7 +121,8 @@ class FuseSettings:
         Per-frame cap on the points used, relative to the vertex count; a larger frame is
         subsampled at random (fixed seed) and its weights scaled so its information is kept.
     rtol : float
-        Relative tolerance of the per-frame multigrid solve (loose: the filter carries the state).
+        Relative tolerance of the per-frame multigrid solve (loose: the filter carries the state;
+        1e-3 and 1e-5 give the same chamfer to 0.1 um on the depth benchmark, 14 % faster).
     seed : int
         Seed of the subsampling.
     """
@@ -115,7 +136,7 @@ class FuseSettings:
     relax_time: float = 10.0
     iterations: int = 4
     points_per_vertex: float = 6.0
-    rtol: float = 1e-5
+    rtol: float = 1e-3
     seed: int = 0
 
     def validate(self) -> "FuseSettings":
@@ -217,11 +238,25 @@ class Fuser:
         s0 = 1e-9 * info_density * self.template.vertex_areas
         self.kf = InformationKalmanFilter(
             K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
-            order=prior_order(st.prior), coordinates=self.X0, rtol=st.rtol,
+            order=prior_order(st.prior), rtol=st.rtol, **self._near_null(),
         )
         # The hierarchy comes from a data-independent matrix (prior plus the typical data
         # information per vertex), so a resumed run rebuilds exactly the same one.
         self.kf.prepare_solver((K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr())
+
+    def _near_null(self) -> dict:
+        """Near-null space of the update solver's smoothed aggregation.
+
+        A closed surface's offset field ``u_i = N_i . t`` (a translation) is what the thin plate
+        on positions leaves (nearly) free, so ``B = N``, rank-revealed; 3 coarse unknowns per
+        aggregate instead of 4 for ``{1, x, y, z}``: 8 % faster per depth frame at the same
+        accuracy (``scripts/bench_fuse_speed.py``).  An open patch keeps ``{1, x, y, z}``: a
+        nearly flat one has ``N`` ~ constant, and its free fields are the tilts ``x, y``.
+        """
+        if not self.template.is_closed:
+            return dict(coordinates=self.X0)
+        U, sv, _ = np.linalg.svd(self.N, full_matrices=False)
+        return dict(near_null_space=U[:, sv > 1e-3 * sv[0]] * np.sqrt(len(self.N)))
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -263,6 +298,7 @@ class Fuser:
             meas = point_to_plane_terms(mesh, P, s, att, self.N)
         return meas
 
+    @_blas_single_thread
     def step(self, points, sigma, t: float, *, index: int | None = None) -> FrameStats:
         """Predict to time ``t`` and fuse one frame of world-frame points.
 
@@ -302,6 +338,7 @@ class Fuser:
         self._iterated_update(linearize, stats)
         return self._finish(stats, t0)
 
+    @_blas_single_thread
     def step_depth(self, depth, intrinsics, pose, sigma, t: float, *, index: int | None = None,
                    samples_per_face: int = SAMPLES_PER_FACE, bilinear: bool = True,
                    gate: float | None = None) -> FrameStats:
@@ -403,6 +440,7 @@ class Fuser:
         u = np.array(self.kf.mean)
         total_it = 0
         info = None
+        robust = None
         for it in range(int(self.settings.iterations)):
             meas, s, scale = linearize(self.template.with_vertices(self.vertices(u)))
             if meas.m == 0:
@@ -411,7 +449,9 @@ class Fuser:
                 self.kf.restore(snap)
             w = np.ones(meas.m)
             if self.settings.outliers != "off" and len(s) >= 2:
-                w, stats.outliers_rejected = self._robust_weights(meas, s)
+                # the sensor model is estimated at the first linearization of the frame only:
+                # re-linearizing moves the attachments, not the sensor's statistics
+                w, stats.outliers_rejected, robust = self._robust_weights(meas, s, robust if it else None)
             rows_per_point = meas.m // len(s)
             Rinv = meas.Rinv * w * (np.repeat(scale, rows_per_point) if np.ndim(scale) else scale)
             if it == 0:
@@ -430,27 +470,31 @@ class Fuser:
             stats.residual_rms_after = info.residual_rms_after
         stats.solver_iterations = total_it
 
-    def _robust_weights(self, meas, s):
+    def _robust_weights(self, meas, s, params=None):
         """Contaminated-Gaussian (eq. 35) EM weights of the rows, relative to ``1/sigma^2``.
 
-        The model (inlier scale, outlier fraction and spread) is re-estimated from this
+        The model (inlier scale, outlier fraction and spread) is estimated from this
         linearization's residuals (``outliers='auto'``; EM on an evenly spaced subset of at most
-        ``ROBUST_SAMPLE`` of them), or uses the fixed outlier fraction.  Returns the factor on
-        ``R^-1`` per row and the number of points more likely outliers.
+        ``ROBUST_SAMPLE`` of them) unless ``params`` (an earlier call's) are given, or uses the
+        fixed outlier fraction.  Returns the factor on ``R^-1`` per row, the number of points
+        more likely outliers, and the parameters.
         """
         from .robust import ContaminatedGaussian, estimate_parameters
 
         rows_per_point = meas.m // len(s)
         rn = np.linalg.norm(meas.r.reshape(len(s), rows_per_point), axis=1)
         if self.settings.outliers == "auto":
-            sub = slice(None, None, max(1, -(-rn.size // ROBUST_SAMPLE)))
-            est = estimate_parameters(rn[sub], s[sub], dim=rows_per_point)
-            model = ContaminatedGaussian(est.scale * s, est.model.sigma2, est.model.epsilon, rows_per_point)
+            if params is None:
+                sub = slice(None, None, max(1, -(-rn.size // ROBUST_SAMPLE)))
+                est = estimate_parameters(rn[sub], s[sub], dim=rows_per_point)
+                params = (est.scale, est.model.sigma2, est.model.epsilon)
+            scale, sigma2, eps = params
+            model = ContaminatedGaussian(scale * s, sigma2, eps, rows_per_point)
         else:
             model = ContaminatedGaussian(s, epsilon=float(self.settings.outliers), dim=rows_per_point)
         w = model.responsibilities(rn)
         factor = model.stiffness(rn) * s**2
-        return np.repeat(factor, rows_per_point), int(np.sum(w < 0.5))
+        return np.repeat(factor, rows_per_point), int(np.sum(w < 0.5)), params
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_arrays(self) -> dict:

@@ -393,7 +393,7 @@ class InformationKalmanFilter:
         deterministic function of the filter state, so a run resumed from a checkpoint repeats an
         uninterrupted one bit for bit.
         """
-        self._solver = MapSolver(A, **self._solver_options)
+        self._solver = MapSolver(A, fixed=self.K_s, **self._solver_options)
 
     def snapshot(self) -> dict:
         """The filter's time-varying state as a dict of plain numpy arrays (copies).
@@ -553,6 +553,18 @@ class InformationKalmanFilter:
         x, _, info = self._posterior(H, Rinv, d, x0, rtol)
         return x[self._pos].copy(), info
 
+    def _prior_plus_diagonal(self, s) -> sp.csr_matrix:
+        """``K_s + diag(s)`` from a cached copy of ``K_s`` with explicit diagonal (one sparse add less)."""
+        if getattr(self, "_Kd", None) is None:
+            Kd = (self.K_s + sp.identity(self.n, format="csr")).tocsr()
+            Kd.sort_indices()
+            row = np.repeat(np.arange(self.n), np.diff(Kd.indptr))
+            self._Kd_pos = np.flatnonzero(Kd.indices == row)
+            self._Kd, self._Kd_diag = Kd, self.K_s.diagonal().copy()
+        A = self._Kd.copy()
+        A.data[self._Kd_pos] = self._Kd_diag + s
+        return A
+
     def _posterior(self, H, Rinv, d, x0, rtol):
         """``(x_+, W = H^T R^-1 H or None for an empty frame, UpdateInfo)``; no state change."""
         t0 = time.perf_counter()
@@ -567,7 +579,12 @@ class InformationKalmanFilter:
         # d - H u: the residual (spring extensions), eq. (25)
         r = d - H @ u
         before = _rms(r)
-        HtRi = (H.T @ Ri).tocsr()
+        if isinstance(H, sp.csr_matrix) and Ri.nnz == m and (Ri.indices == np.arange(m)).all():
+            # diagonal R^-1: scale H's rows in place of a sparse product
+            Hs = sp.csr_matrix((H.data * np.repeat(Ri.data, np.diff(H.indptr)), H.indices, H.indptr), shape=H.shape)
+            HtRi = Hs.T.tocsr()
+        else:
+            HtRi = (H.T @ Ri).tocsr()
         # W = H^T R^-1 H, the data information (eq. 27)
         W = (HtRi @ H).tocsr()
         # g = H^T R^-1 (d - H u), the spring forces (eq. 11)
@@ -591,13 +608,16 @@ class InformationKalmanFilter:
         else:
             if self.information == "diagonal":
                 # (K_s + S'_- + H^T R^-1 H) du = H^T R^-1 (d - H u)   (eq. 29; exact data term)
-                A = (self.K_s + sp.diags(self._s) + W).tocsr()
+                A = (self._prior_plus_diagonal(self._s) + W).tocsr()
             else:
                 A = (self.K_s + self._Sp + W).tocsr()
             if self._solver is None:
-                self._solver = MapSolver(A, **self._solver_options)
+                self._solver = MapSolver(A, fixed=self.K_s, **self._solver_options)
             else:
-                self._solver.update(A)  # same unknowns every frame: keep the hierarchy
+                # same unknowns every frame: keep the hierarchy; its coarse levels see the
+                # time-varying part lumped to a diagonal (S' is one already)
+                lumped = (self._s + _lump(W, "rowsum")) if self.information == "diagonal" else None
+                self._solver.update(A, lumped=lumped)
             du0 = None
             if x0 is not None:
                 du0 = _as_state(x0, n, "x0")

@@ -284,14 +284,14 @@ def projective_association(mesh: TriMesh, depth, intrinsics, pose, sigma, *, gat
     nrm = np.column_stack([e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1], e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2],
                            e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]])
     dbl = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
-    view = tri.mean(axis=1) - c
+    view = (tri[:, 0] + tri[:, 1] + tri[:, 2]) * (1.0 / 3.0) - c
     # cos of the angle between the outward normal and the direction to the sensor
     cosf = -np.einsum("ij,ij->i", nrm, view) / np.maximum(dbl * np.linalg.norm(view, axis=1), 1e-300)
     # Cull per triangle first (back faces, grazing, degenerate): a closed surface shows at most half.
     front = np.flatnonzero((cosf > min_cos) & (dbl > 0))
     fn = nrm[front] / dbl[front, None]
     # samples s = sum_j b_j V[F[f, j]] of the front triangles: (len(front) * k, 3)
-    S = np.einsum("kj,fjc->fkc", pattern, tri[front]).reshape(-1, 3)
+    S = np.matmul(pattern, tri[front]).reshape(-1, 3)
     loc = np.repeat(np.arange(front.size), k)  # index into `front`
     uv, z, Xs = project_points(S, K, T)
     inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < K.height - 0.5)
@@ -320,7 +320,8 @@ def projective_association(mesh: TriMesh, depth, intrinsics, pose, sigma, *, gat
     m = idx.size
     # point-to-plane rows (surfkf.measurements.point_to_plane_terms with this attachment)
     cols = F[face]
-    vals = bary * np.einsum("mj,mkj->mk", nf, Nd[cols])
-    H = sp.csr_matrix((vals.ravel(), (np.repeat(np.arange(m), 3), cols.ravel())), shape=(m, n))
+    vals = bary * np.matmul(Nd[cols], nf[:, :, None])[:, :, 0]
+    # three distinct vertices per row: the CSR arrays directly, no COO sort
+    H = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, n))
     meas = Measurement(H, 1.0 / sig**2, np.einsum("ij,ij->i", nf, diff))
     return DepthAssociation(meas, face, bary, S, P, sig, pixels, n_cand)

@@ -38,6 +38,9 @@ from .errors import ConvergenceError, InputError
 __all__ = [
     "SolveInfo",
     "MapSolver",
+    "VCycle",
+    "DiagonalGalerkin",
+    "pcg",
     "DirectSolver",
     "map_system",
     "map_estimate",
@@ -56,6 +59,19 @@ DIRECT_THRESHOLD = 4000
 #: unknown per near-null vector): with 500 a 10k-vertex thin plate kept 1912 coarse unknowns whose
 #: sparse LU dominated every V-cycle (2.3x slower per scan than with 100, and 2.6x the memory).
 SA_MAX_COARSE = 100
+
+#: Coarsest levels up to this size are factored densely (Cholesky) by :class:`VCycle`.
+DENSE_COARSE = 1500
+
+#: :class:`DiagonalGalerkin` is used when its map has at most this many entries (12 bytes each;
+#: about 170 per vertex for a thin plate's 4 near-null vectors); larger problems recompute the
+#: triple product on every update instead.
+GALERKIN_MAX_ENTRIES = 20_000_000
+#: Coarse pattern positions are looked up in a dense table while ``n_c^2`` is at most this.
+GALERKIN_TABLE = 16_000_000
+
+#: :func:`pcg` recomputes the residual from ``A`` every this many iterations.
+PCG_RECOMPUTE = 8
 
 
 @dataclass
@@ -144,6 +160,179 @@ def _relres(A, x, b) -> float:
     return float(np.max(r))
 
 
+class DiagonalGalerkin:
+    """First coarse operator of ``A = C + diag(x)`` as a linear function of ``x``.
+
+    ``P^T (C + diag(x)) P = P^T C P + sum_i x_i p_i p_i^T`` (``p_i`` the i-th row of ``P``):
+    with ``P^T C P`` and the map ``T : x -> data of sum_i x_i p_i p_i^T`` precomputed, a new
+    coarse operator costs one sparse mat-vec instead of two sparse matrix products (measured
+    13 ms -> 2 ms for a 10k-vertex thin plate with 4 near-null vectors).
+
+    Parameters
+    ----------
+    C : (n, n) sparse
+        The part that never changes (e.g. a prior stiffness).
+    P : (n, n_c) csr
+        Interpolation (``R = P^T``).
+    """
+
+    def __init__(self, C, P):
+        P = _sorted_csr(P)
+        n, nc = P.shape
+        PtCP = _sorted_csr((P.T @ _as_square_csr(C, "C") @ P).tocsr())
+        # pattern: union of P^T C P and P^T P (entries fed by the diagonal alone)
+        Z = _sorted_csr((abs(PtCP) + abs(P.T) @ abs(P)).tocsr())
+        Z.data[:] = 0.0
+        self.pattern = Z
+        zkeys = np.repeat(np.arange(nc, dtype=np.int64), np.diff(Z.indptr)) * nc + Z.indices
+        # C's coarse data placed in Z's pattern
+        ckeys = np.repeat(np.arange(nc, dtype=np.int64), np.diff(PtCP.indptr)) * nc + PtCP.indices
+        self.c_data = np.zeros(Z.nnz)
+        np.add.at(self.c_data, np.searchsorted(zkeys, ckeys), PtCP.data)
+        # T^T: row i holds, for every pair (a, b) of fine row i's nonzeros, p_ia p_ib at the
+        # position of (a, b) in Z.  Rows are grouped by their nonzero count c, so each group's
+        # pairs are one (rows, c, c) broadcast; T^T is assembled in CSR directly (no sort).
+        cnt = np.diff(P.indptr).astype(np.int64)
+        lookup = None
+        if nc * nc <= GALERKIN_TABLE:
+            lookup = np.full(nc * nc, -1, dtype=np.int64)
+            lookup[zkeys] = np.arange(Z.nnz)
+        pos = np.empty(int(np.sum(cnt * cnt)), dtype=np.int64)
+        val = np.empty(pos.size)
+        start = np.cumsum(cnt * cnt) - cnt * cnt
+        for c in np.unique(cnt[cnt > 0]):
+            rows = np.flatnonzero(cnt == c)
+            at = P.indptr[rows][:, None] + np.arange(c)  # (r, c) positions in P
+            keys = (P.indices[at].astype(np.int64) * nc)[:, :, None] + P.indices[at][:, None, :]
+            out = (start[rows][:, None] + np.arange(c * c)).ravel()
+            pos[out] = lookup[keys.ravel()] if lookup is not None else np.searchsorted(zkeys, keys.ravel())
+            val[out] = (P.data[at][:, :, None] * P.data[at][:, None, :]).ravel()
+        indptr = np.concatenate([[0], np.cumsum(cnt * cnt)])
+        self._Tt = sp.csr_matrix((val, pos, indptr), shape=(n, Z.nnz))
+
+    @staticmethod
+    def size(P) -> int:
+        """Entries of ``T`` for interpolation ``P`` (sum over fine rows of nnz squared)."""
+        cnt = np.diff(sp.csr_matrix(P).indptr).astype(np.int64)
+        return int(np.sum(cnt * cnt))
+
+    def __call__(self, x) -> sp.csr_matrix:
+        """``P^T (C + diag(x)) P`` as a sorted csr matrix."""
+        A1 = self.pattern.copy()
+        A1.data = self.c_data + self._Tt.T @ np.asarray(x, dtype=np.float64)
+        return A1
+
+
+class VCycle:
+    """One multigrid V-cycle as a fixed SPD preconditioner ``z = M r``, without per-call overhead.
+
+    The same cycle as pyamg's ``MultilevelSolver.aspreconditioner(cycle='V')`` with the
+    symmetric Gauss-Seidel smoothers of :class:`MapSolver` (one forward and one backward sweep
+    before and after each coarse correction), called straight through pyamg's compiled
+    relaxation: pyamg's Python-level cycle (a residual norm and checks per application) cost
+    1.4x the work itself on a 10k-unknown thin plate.  The coarsest level is factored once
+    (dense Cholesky up to ``DENSE_COARSE`` unknowns, else sparse LU).
+
+    Parameters
+    ----------
+    levels : list of pyamg levels
+        ``A`` (csr, sorted) on every level, ``R`` and ``P`` (csr) on all but the last.
+    """
+
+    def __init__(self, levels):
+        import scipy.linalg as sla
+
+        self._levels = [(lv.A, lv.R, lv.P) for lv in levels[:-1]]
+        Ac = levels[-1].A
+        self._dense = None
+        if Ac.shape[0] <= DENSE_COARSE:
+            try:
+                self._dense = sla.cho_factor(Ac.toarray())
+            except np.linalg.LinAlgError:  # numerically semidefinite (no data yet): pivot instead
+                self._dense = None
+        if self._dense is None:
+            self._lu = spla.splu(sp.csc_matrix(Ac))
+
+    def _coarse(self, b):
+        import scipy.linalg as sla
+
+        if self._dense is not None:
+            return sla.cho_solve(self._dense, b)
+        return self._lu.solve(b)
+
+    def __call__(self, b, lvl: int = 0) -> np.ndarray:
+        from pyamg import amg_core
+
+        if lvl == len(self._levels):
+            return self._coarse(b)
+        if lvl == 0:  # the compiled sweeps read raw memory: a strided column would be misread
+            b = np.ascontiguousarray(b, dtype=np.float64)
+        A, R, P = self._levels[lvl]
+        n = A.shape[0]
+        x = np.zeros(n)
+        gs = amg_core.gauss_seidel
+        gs(A.indptr, A.indices, A.data, x, b, 0, n, 1)  # pre-smoothing: symmetric sweep
+        gs(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
+        x += P @ self(R @ (b - A @ x), lvl + 1)
+        gs(A.indptr, A.indices, A.data, x, b, 0, n, 1)  # post-smoothing: symmetric sweep
+        gs(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
+        return x
+
+
+def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
+    """Preconditioned conjugate gradients for SPD ``A x = b``.
+
+    Stops when ``|b - A x| <= rtol |b|`` (the recurrence residual, recomputed from ``A`` every
+    ``PCG_RECOMPUTE`` iterations so that rounding cannot fake convergence at tight ``rtol``).
+
+    Parameters
+    ----------
+    A : (n, n) sparse SPD
+    b : (n,) float64
+    M : callable
+        SPD preconditioner, ``M(r) -> (n,)``.
+    x0 : (n,) float64, optional
+        Initial guess.
+    rtol : float
+    maxiter : int
+
+    Returns
+    -------
+    x : (n,) float64
+    residuals : list of float
+        ``|r_k|`` per iteration, the initial one first.
+    """
+    x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
+    r = b - A @ x
+    tol = rtol * (np.linalg.norm(b) or 1.0)
+    res = [float(np.linalg.norm(r))]
+    if res[0] <= tol:
+        return x, res
+    z = M(r)
+    p = z.copy()
+    rz = float(r @ z)
+    for it in range(1, maxiter + 1):
+        Ap = A @ p
+        pAp = float(p @ Ap)
+        if pAp <= 0.0:  # breakdown (A not positive definite, or converged to rounding)
+            break
+        alpha = rz / pAp
+        x += alpha * p
+        if it % PCG_RECOMPUTE:
+            r -= alpha * Ap
+        else:
+            r = b - A @ x
+        res.append(float(np.linalg.norm(r)))
+        if res[-1] <= tol:
+            break
+        z = M(r)
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x, res
+
+
 class MapSolver:
     """Multigrid-preconditioned CG for SPD systems ``A x = b`` with hierarchy reuse.
 
@@ -170,6 +359,10 @@ class MapSolver:
         Maximum CG iterations per right-hand side.
     strict : bool
         Raise :class:`~surfkf.errors.ConvergenceError` when ``rtol`` is not reached.
+    fixed : (n, n) sparse, optional
+        The part ``C`` of every later matrix that never changes (e.g. a prior stiffness): then
+        ``update(A, lumped=x)`` takes the first coarse operator from ``C + diag(x)`` through
+        :class:`DiagonalGalerkin`, one sparse mat-vec instead of a triple product.
 
     Notes
     -----
@@ -189,6 +382,7 @@ class MapSolver:
         rtol: float = 1e-8,
         maxiter: int = 500,
         strict: bool = False,
+        fixed=None,
     ):
         self.A = _as_square_csr(A)
         n = self.A.shape[0]
@@ -208,6 +402,13 @@ class MapSolver:
         if method == "sa":
             self._B = self._near_null(n, coordinates, near_null_space)
         self._build()
+        self._galerkin = None
+        if fixed is not None and self.ml is not None and len(self.ml.levels) > 1:
+            fixed = _as_square_csr(fixed, "fixed")
+            if fixed.shape != self.A.shape:
+                raise InputError(f"fixed: expected shape {self.A.shape}, got {fixed.shape}")
+            if DiagonalGalerkin.size(self.ml.levels[0].P) <= GALERKIN_MAX_ENTRIES:
+                self._galerkin = DiagonalGalerkin(fixed, self.ml.levels[0].P)
 
     @staticmethod
     def _near_null(n, coordinates, near_null_space):
@@ -274,11 +475,22 @@ class MapSolver:
         sm = ("gauss_seidel", {"sweep": "symmetric"})
         change_smoothers(self.ml, sm, sm)
         self.ml.coarse_solver = coarse_grid_solver(COARSE_SOLVER)
+        self._cycle = VCycle(self.ml.levels)
 
-    def update(self, A) -> None:
+    def update(self, A, *, lumped=None) -> None:
         """Replace the matrix, reusing the hierarchy's interpolation.
 
         Use when only the data term changed (same unknowns, prior unchanged or nearly so).
+
+        Parameters
+        ----------
+        A : (n, n) sparse SPD
+            The new matrix (used exactly on the finest level).
+        lumped : (n,) float64, optional
+            With ``fixed=C`` given at construction: a non-negative diagonal with ``A - C``
+            ~ ``diag(lumped)`` on smooth fields (e.g. row sums of ``|A - C|``).  The coarse
+            operators are then built from ``C + diag(lumped)``: the same CG iterations on the
+            filter's systems (measured) at a fraction of the cost.
         """
         A = _as_square_csr(A)
         if A.shape != self.A.shape:
@@ -289,7 +501,14 @@ class MapSolver:
             return
         levels = self.ml.levels
         levels[0].A = A
-        for i in range(len(levels) - 1):
+        first = 0
+        if lumped is not None and self._galerkin is not None:
+            x = np.asarray(lumped, dtype=np.float64)
+            if x.shape != (A.shape[0],) or not np.isfinite(x).all() or (x < 0).any():
+                raise InputError(f"lumped: expected ({A.shape[0]},) finite non-negative values, got shape {x.shape}")
+            levels[1].A = self._galerkin(x)
+            first = 1
+        for i in range(first, len(levels) - 1):
             levels[i + 1].A = levels[i].R @ levels[i].A @ levels[i].P
         self._finish_hierarchy()
 
@@ -332,17 +551,9 @@ class MapSolver:
             if bn == 0.0:
                 X[:, k] = 0.0
                 continue
-            res: list = []
-            xk = self.ml.solve(
-                bk,
-                x0=None if X0 is None else X0[:, k].copy(),
-                tol=tol,
-                maxiter=self.maxiter,
-                accel="cg",
-                residuals=res,
-            )
+            xk, res = pcg(self.A, bk, self._cycle, x0=None if X0 is None else X0[:, k], rtol=tol,
+                          maxiter=self.maxiter)
             X[:, k] = xk
-            # pyamg reports absolute residual norms for CG; convert to relative.
             residuals = [r / bn for r in res]
             total_it += max(len(res) - 1, 0)
             rk = float(np.linalg.norm(bk - self.A @ xk) / bn)
@@ -360,7 +571,7 @@ class MapSolver:
         """The hierarchy as a ``scipy.sparse.linalg.LinearOperator`` (one V-cycle)."""
         if self.ml is None:
             return spla.LinearOperator(self.A.shape, matvec=lambda v: self._direct.solve(v)[0])
-        return self.ml.aspreconditioner(cycle="V")
+        return spla.LinearOperator(self.A.shape, matvec=lambda v: self._cycle(np.ravel(v)))
 
 
 def map_system(K, H, Rinv, d, *, rest=None):

@@ -6,7 +6,7 @@ import scipy.sparse as sp
 
 from surfkf.errors import ConvergenceError, InputError
 from surfkf.grid_energy import grid_coordinates, grid_interpolation, membrane_energy_grid, thin_plate_energy_grid
-from surfkf.solve import DirectSolver, MapSolver, map_estimate, map_system, spd_solve
+from surfkf.solve import DiagonalGalerkin, DirectSolver, MapSolver, VCycle, map_estimate, map_system, pcg, spd_solve
 
 
 def _problem(n=96, order=1, lam=1e-3, frac=0.2, seed=0):
@@ -155,3 +155,50 @@ def test_strict_raises_when_not_converged():
     A, b = map_system(K, H, np.ones(H.shape[0]), d)
     with pytest.raises(ConvergenceError, match="rtol"):
         MapSolver(A, method="rs", rtol=1e-14, maxiter=2, strict=True).solve(b)
+
+
+def test_diagonal_galerkin_is_the_exact_triple_product():
+    K, H, d, X, rng = _problem(order=2)
+    A = (K + sp.diags(rng.uniform(0.1, 2.0, K.shape[0]))).tocsr()
+    s = MapSolver(A, method="sa", coordinates=X)
+    P = s.ml.levels[0].P
+    G = DiagonalGalerkin(K, P)
+    for x in (np.zeros(K.shape[0]), rng.uniform(0.0, 5.0, K.shape[0])):
+        ref = (P.T @ (K + sp.diags(x)) @ P).toarray()
+        assert np.abs(G(x).toarray() - ref).max() <= 1e-12 * np.abs(ref).max()
+
+
+def test_update_with_lumped_diagonal_solves_the_exact_system():
+    """Coarse levels from C + diag(row sums): the fine system is still solved to rtol."""
+    K, H, d, X, rng = _problem(order=2)
+    m = H.shape[0]
+    A1, b1 = map_system(K, H, np.ones(m), d)
+    s = MapSolver(A1, method="sa", coordinates=X, rtol=1e-10, fixed=K)
+    A2, b2 = map_system(K, H, rng.uniform(0.5, 4.0, m), d + 0.05)
+    V = (A2 - K).tocsr()
+    s.update(A2, lumped=np.asarray(abs(V).sum(axis=1)).ravel())
+    x, info = s.solve(b2)
+    ref = spd_solve(A2, b2)
+    assert info.converged and np.linalg.norm(x - ref) <= 1e-7 * np.linalg.norm(ref)
+    exact = MapSolver(A2, method="sa", coordinates=X, rtol=1e-10).solve(b2)[1]
+    assert info.iterations <= exact.iterations + 3  # the lumped coarse levels are as good
+    with pytest.raises(InputError, match="lumped"):
+        s.update(A2, lumped=-np.ones(A2.shape[0]))
+
+
+def test_vcycle_is_a_symmetric_positive_definite_preconditioner():
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, _ = map_system(K, H, np.ones(H.shape[0]), d)
+    ms = MapSolver(A, method="sa", coordinates=X)
+    M = VCycle(ms.ml.levels)
+    n = A.shape[0]
+    Y = rng.standard_normal((n, 4))
+    MY = np.column_stack([M(y) for y in Y.T])  # strided columns on purpose
+    # the same cycle as pyamg's own (symmetric Gauss-Seidel, exact coarse solve)
+    pm = ms.ml.aspreconditioner(cycle="V")
+    assert np.abs(MY[:, 0] - pm @ np.ascontiguousarray(Y[:, 0])).max() <= 1e-10 * np.abs(MY[:, 0]).max()
+    G = Y.T @ MY
+    assert np.allclose(G, G.T, rtol=1e-10, atol=1e-12 * np.abs(G).max())
+    assert np.linalg.eigvalsh(0.5 * (G + G.T)).min() > 0
+    x, res = pcg(A, Y[:, 0], M, rtol=1e-10)
+    assert res[-1] <= 1e-10 * np.linalg.norm(Y[:, 0]) and np.linalg.norm(A @ x - Y[:, 0]) <= 1e-9 * np.linalg.norm(Y[:, 0])
