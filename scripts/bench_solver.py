@@ -171,6 +171,10 @@ class Problem:
             truth = P[:, 2] + 0.3 * P[:, 0] * P[:, 1]
         d = truth + SIGMA * rng.standard_normal(m)
         A, b = map_system(self.K, H, np.full(m, self.w), d)
+        # the data term lumped for the coarse levels (MapSolver.update(lumped=)): row sums of
+        # |H|^T R^-1 |H|, two products with H
+        aH = abs(H)
+        self.lumped = np.asarray(aH.T @ (self.w * (aH @ np.ones(H.shape[1])))).ravel()
         t_data = time.perf_counter() - t
         return self._on_pattern(A), b, t_data
 
@@ -277,6 +281,10 @@ def blas_threads(prefix: str, n: int):
     return threadpool_limits(limits={prefix: n})
 
 
+#: Per-scan updates take the first coarse operator from K + diag(lumped data) (``--no-lumped``: the
+#: full Galerkin triple product every scan).
+LUMPED = True
+
 NUMPY_BLAS = "libscipy_openblas"
 CHOLMOD_BLAS = "libopenblas"
 
@@ -287,7 +295,8 @@ def relres(A, x, b) -> float:
 
 def make_solver(A, prob: Problem, variant: str = "auto", rtol: float = 1e-8, maxiter: int = 300) -> MapSolver:
     if variant == "auto":
-        return MapSolver(A, method="auto", order=prob.order, coordinates=prob.coordinates, rtol=rtol, maxiter=maxiter)
+        return MapSolver(A, method="auto", order=prob.order, coordinates=prob.coordinates, rtol=rtol, maxiter=maxiter,
+                         fixed=prob.K if LUMPED else None)
     if variant == "rs":
         return MapSolver(A, method="rs", rtol=rtol, maxiter=maxiter)
     if variant == "sa":  # the near-null space the prior's order calls for
@@ -316,7 +325,8 @@ def bench_amg(prob: Problem, scans: int, rtol: float, variant: str = "auto") -> 
     per = []
     for k in range(1, scans + 1):
         A, b, t_data = prob.scan(k)
-        tu, cu, _ = timed(solver.update, A)
+        lumped = prob.lumped if (LUMPED and variant == "auto") else None
+        tu, cu, _ = timed(lambda: solver.update(A, lumped=lumped))
         ts, cs, (x, info) = timed(solver.solve, b, x0=x)
         per.append(dict(t_update=tu, cpu_update=cu, t_solve=ts, cpu_solve=cs, it=info.iterations,
                         conv=bool(info.converged), res=relres(A, x, b), t_data=t_data))
@@ -607,6 +617,8 @@ def parse_args(argv=None):
     p.add_argument("--scans", type=int, default=3, help="per-scan repetitions (best is reported; 2 above 1M unknowns)")
     p.add_argument("--rtol", type=float, default=1e-8)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-lumped", action="store_true",
+                   help="per-scan update recomputes every Galerkin product (no MapSolver fixed/lumped)")
     p.add_argument("--no-direct", action="store_true", help="skip CHOLMOD and splu")
     p.add_argument("--cholmod-max-n", type=int, default=5_000_000)
     p.add_argument("--splu-max-n", type=int, default=262_144)
@@ -625,6 +637,8 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    global LUMPED
+    LUMPED = not args.no_lumped
     sizes = [parse_size(t) for t in args.sizes.split(",") if t.strip()]
     energies = [e.strip() for e in args.energies.split(",")]
     smoothings = [s.strip() for s in args.smoothing.split(",")]
