@@ -272,8 +272,23 @@ def _interrupts_raise():
             signal.signal(s, h)
 
 
+def _without_open3d_ml() -> None:
+    """Keep ``import open3d`` from importing Open3D-ML, which surfkf never uses.
+
+    open3d 0.19's ``__init__`` ends with ``import open3d.ml``, whose datasets import
+    scikit-learn: 1.1 s of the 2.1 s import, paid by every command.  A placeholder module in
+    its place (only in this process, only if open3d is not loaded yet) skips it; everything
+    surfkf calls (geometry, t.geometry, pipelines, io) is untouched.
+    """
+    import types
+
+    if "open3d" not in sys.modules and "open3d.ml" not in sys.modules:
+        sys.modules["open3d.ml"] = types.ModuleType("open3d.ml", "Open3D-ML, not loaded by the surfkf command line")
+
+
 def main(argv=None) -> int:
     """Entry point of the ``surfkf`` console script; returns the exit code."""
+    _without_open3d_ml()
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = os.environ.get("SURFKF_DEBUG") == "1"

@@ -321,3 +321,13 @@ def test_interrupt_inside_exec_of_a_string_still_exits_130(tmp_path):
                           timeout=120)
     assert proc.returncode == 130, (proc.returncode, proc.stderr)
     assert "interrupted" in proc.stderr
+
+
+def test_cli_does_not_load_open3d_ml(tmp_path):
+    # Open3D-ML (datasets -> scikit-learn) is half of open3d's import time and unused by surfkf
+    code = ("import sys, surfkf.cli as c\nc._without_open3d_ml()\nimport open3d\n"
+            "import open3d.t.geometry as g\nassert hasattr(g, 'RaycastingScene')\n"
+            "print('sklearn' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "False"
