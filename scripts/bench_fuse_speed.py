@@ -13,8 +13,11 @@ The same simulated 640x480 depth frames (blob of ``surfkf.shapes``, range noise 
   equal to the template's mean edge length; its seconds are integration plus marching cubes, so
   its per-frame time includes its share of one mesh extraction.
 
-The template is a sphere fitted (``surfkf.fit.fit_surface``) to the first three frames, as
-``surfkf fuse`` does; fitting it is not timed.  Accuracy: :func:`surfkf.metrics.compare_meshes`
+The template is the one ``surfkf fuse`` starts from with its defaults
+(:func:`surfkf.fuse_template.fuse_template` on the first frames: the implicit level-set
+template, low-pass filtered; ``--template sphere3``: a sphere fitted to the first three frames,
+this benchmark's template before); building it is not timed (TSDF's volume allocation is not
+either).  Accuracy: :func:`surfkf.metrics.compare_meshes`
 against the ground truth (chamfer = mean of accuracy and completeness, F-score at 1 mm).
 Per-frame seconds are wall-clock means over the frames; the ratio is to TSDF's per-frame time.
 """
@@ -43,14 +46,30 @@ def make_data(n_views: int, sigma: float, outliers: float, seed: int):
     return V, F, K, seq
 
 
-def make_template(seq, resolution: int, sigma: float):
+def make_template(seq, resolution: int, sigma: float, settings, kind: str = "cli"):
+    """The template ``surfkf fuse`` would start from, or (``kind='sphere3'``) a sphere fitted to the first 3 frames.
+
+    ``cli``: :func:`surfkf.fuse_template.fuse_template` on the CLI's preview (the first
+    ``PREVIEW_FRAMES`` frames, at most ``PREVIEW_POINTS`` points, normals toward each camera).
+    """
     from surfkf.fit import fit_surface
+    from surfkf.fuse_cli import PREVIEW_FRAMES, PREVIEW_POINTS
+    from surfkf.fuse_template import fuse_template
+    from surfkf.normals import oriented_normals, subsample_scans
     from surfkf.simulate import depth_scan_to_points
     from surfkf.templates import sphere_template
 
-    P0 = np.vstack([depth_scan_to_points(f.scan).points_world for f in seq.frames[:3]])
-    P0 = P0[np.random.default_rng(0).choice(len(P0), min(len(P0), 100_000), replace=False)]
-    return fit_surface(P0, sigma, sphere_template(P0, resolution=resolution), max_iterations=40).mesh
+    if kind == "sphere3":
+        P0 = np.vstack([depth_scan_to_points(f.scan).points_world for f in seq.frames[:3]])
+        P0 = P0[np.random.default_rng(0).choice(len(P0), min(len(P0), 100_000), replace=False)]
+        return fit_surface(P0, sigma, sphere_template(P0, resolution=resolution), max_iterations=40).mesh
+    scans = [(depth_scan_to_points(f.scan).points_world, f.camera.pose[:3, 3]) for f in seq.frames[:PREVIEW_FRAMES]]
+    scans = subsample_scans(scans, PREVIEW_POINTS)
+    P0 = np.vstack([P for P, _ in scans])
+    N0 = np.vstack([oriented_normals(P, c - P) for P, c in scans])
+    origins = np.array([c for _, c in scans])
+    _, template, _ = fuse_template(P0, N0, settings, resolution=resolution, origins=origins, sigma=sigma)
+    return template
 
 
 def run_fuser(template, seq, sigma: float, mode: str, settings, depth_options):
@@ -92,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-bilinear", action="store_true", help="step_depth: nearest-pixel depth lookup")
     ap.add_argument("--skip-step", action="store_true", help="leave out the (slow) point path")
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--template", choices=("cli", "sphere3"), default="cli",
+                    help="cli: what surfkf fuse starts from [default]; sphere3: a sphere fitted to 3 frames")
     args = ap.parse_args(argv)
 
     from surfkf.fuse import FuseSettings
@@ -111,7 +132,7 @@ def main(argv=None) -> int:
 
     rows = []
     for r in res:
-        tm = make_template(seq, r, args.sigma)
+        tm = make_template(seq, r, args.sigma, settings, args.template)
         voxel = tm.mean_edge_length
         # TSDF: best of two runs (the first one warms open3d up)
         t_tsdf = np.inf

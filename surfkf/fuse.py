@@ -80,11 +80,13 @@ def _blas_single_thread(method):
     from functools import wraps
 
     @wraps(method)
-    def wrapper(*args, **kwargs):
-        from threadpoolctl import threadpool_limits
+    def wrapper(self, *args, **kwargs):
+        if self._threads is None:  # scanning the loaded libraries costs ~3 ms: once per fuser
+            from threadpoolctl import ThreadpoolController
 
-        with threadpool_limits(limits=1, user_api="blas"):
-            return method(*args, **kwargs)
+            self._threads = ThreadpoolController()
+        with self._threads.limit(limits=1, user_api="blas"):
+            return method(self, *args, **kwargs)
 
     return wrapper
 
@@ -210,6 +212,7 @@ class Fuser:
         self.time = None
         self.frames_done = 0
         self._rng = as_rng(self.settings.seed)
+        self._threads = None
         if info_density is not None:
             self._build(as_positive(info_density, "info_density"))
 

@@ -20,19 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError, Interrupted, ResumeError
+from .fuse_template import TEMPLATE_PRIOR_SMOOTHING, fuse_template
 
 __all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
 
 CHECKPOINT = "checkpoint.npz"
 PREVIEW_FRAMES = 10
 PREVIEW_POINTS = 200_000
-#: The implicit template is low-pass filtered by a thin-plate prior at this many smoothing
-#: lengths (surfkf.prior.prior_smoothed): the prior acts on the deformation from the template and
-#: would keep the template's fine-scale error.  Measured (fused chamfer, defaults otherwise):
-#: synthetic blob with 5 % ray outliers 0.080 -> 0.060 mm, bundled example 0.099 -> 0.073,
-#: bunny 0.078 -> 0.093 (surfkf fuse; in a script, 1.0: 0.067 / 0.082 / 0.083;
-#: 2.0: 0.058 / 0.070 / 0.098).
-TEMPLATE_PRIOR_SMOOTHING = 1.5
 
 
 def add_fuse_parser(sub, add_model_options) -> None:
@@ -148,13 +142,9 @@ def _write_surface(path: Path, fuser, variance_method: str) -> None:
 
 def run_fuse(args) -> int:
     from .cli import Progress, _log
-    from .fit import fit_surface
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
-    from .mesh_energy import enclosed_volume
-    from .metrics import is_closed
     from .surface import TriMesh
-    from .templates import implicit_or_sphere, make_template, template_kind
 
     settings = _settings_from_args(args)
     if args.checkpoint_every < 1:
@@ -190,40 +180,12 @@ def run_fuse(args) -> int:
         outdir.mkdir(parents=True, exist_ok=True)
         t_tmpl = time.perf_counter()
         P0, origins, N0 = _preview(seq, with_normals=args.template in ("auto", "implicit"))
-        if N0 is not None:
-            from .fit import isolated_points
-
-            keep = ~isolated_points(P0)  # stray returns would add blobs to the implicit field
-            P0, N0 = P0[keep], N0[keep]
-        kind = template_kind(args.template, P0, origins, N0 is not None)
-        template_kind_used = str(kind)
-        if kind == "implicit":
-            kind, template, problem = implicit_or_sphere(args.template, P0, N0, resolution=args.resolution)
-            template_kind_used = kind
-            if problem:
-                print(f"surfkf: warning: the implicit template failed ({problem}); using a sphere", file=sys.stderr)
-        else:
-            template = make_template(kind, P0, resolution=args.resolution, origins=origins)
-        if (kind not in ("implicit", "sphere", "plane") and is_closed(template.F)
-                and enclosed_volume(template.V, template.F) < 0):
-            # Projective association culls back faces: a closed template must face outward.
-            print("surfkf: warning: the template's faces are wound inward; fusing with them flipped "
-                  "(vertex order kept)", file=sys.stderr)
-            template = TriMesh(template.V, template.F[:, ::-1].copy())
-        if kind in ("sphere", "plane"):
-            # A generated sphere or plane is first fitted (robustly) to the first frames, so the
-            # filter starts near the data and its rest shape is the object as first seen.  The
-            # implicit template already passes through the data.
-            s0 = args.sigma if args.sigma is not None else (seq[0].sigma or 0.001)
-            template = fit_surface(P0, s0, template, prior=settings.prior, smoothing=settings.smoothing,
-                                   outliers=settings.outliers, max_iterations=40).mesh
-        elif kind == "implicit" and args.template_smoothing > 0:
-            from .prior import prior_smoothed
-
-            ell = settings.smoothing or template.mean_edge_length
-            # Always the thin plate: its null space keeps affine shapes, while a membrane low-pass is a
-            # mean-curvature flow that shrinks a closed surface as a whole.
-            template = prior_smoothed(template, args.template_smoothing * ell, "thin-plate")
+        s0 = args.sigma if args.sigma is not None else (seq[0].sigma or 0.001)
+        template_kind_used, template, notes = fuse_template(
+            P0, N0, settings, template=args.template, resolution=args.resolution, origins=origins, sigma=s0,
+            template_smoothing=args.template_smoothing)
+        for note in notes:
+            print(f"surfkf: warning: {note}", file=sys.stderr)
         fuser = Fuser(template, settings)
         template_seconds = time.perf_counter() - t_tmpl
     if args.save_frames:

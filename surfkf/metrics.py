@@ -395,8 +395,9 @@ def _edge_counts(F) -> np.ndarray:
     if F.size == 0:
         return np.zeros(0, dtype=np.int64)
     F = as_faces(F, int(np.max(F)) + 1)
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(E, axis=0, return_counts=True)
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1).astype(np.int64)
+    # one integer key per undirected edge: np.unique on rows (axis=0) is 10x slower
+    _, counts = np.unique(E[:, 0] * (int(E.max()) + 1) + E[:, 1], return_counts=True)
     return counts
 
 

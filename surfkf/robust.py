@@ -44,6 +44,8 @@ Szeliski & Terzopoulos, Appendix B, eq. (35); eqs. (10-12) for the springs the w
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -225,8 +227,9 @@ class ParameterEstimate:
     converged: bool = False
 
 
+@functools.lru_cache(maxsize=None)
 def _chi_median(dim: int) -> float:
-    from scipy.stats import chi
+    from scipy.stats import chi  # a frozen scipy distribution costs ~1 ms: computed once per dim
 
     return float(chi(dim).median())
 
