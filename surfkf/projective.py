@@ -208,10 +208,12 @@ def lookup_depth(depth, uv, *, bilinear: bool = True, max_jump: float = np.inf):
         v0 = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 2)
         fu = np.clip(uv[:, 0] - u0, 0.0, 1.0)
         fv = np.clip(uv[:, 1] - v0, 0.0, 1.0)
-        d00, d01 = depth[v0, u0], depth[v0, u0 + 1]
-        d10, d11 = depth[v0 + 1, u0], depth[v0 + 1, u0 + 1]
-        taps = np.stack([d00, d01, d10, d11])
-        ok = (taps.min(axis=0) > 0) & (np.ptp(taps, axis=0) <= max_jump)
+        flat = depth.ravel()
+        i00 = v0 * w + u0
+        d00, d01, d10, d11 = flat[i00], flat[i00 + 1], flat[i00 + w], flat[i00 + w + 1]
+        lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
+        hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+        ok = (lo > 0) & (hi - lo <= max_jump)
         di = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
         d = np.where(ok, di, d)
         exact = ok
@@ -320,7 +322,10 @@ def projective_association(mesh: TriMesh, depth, intrinsics, pose, sigma, *, gat
     m = idx.size
     # point-to-plane rows (surfkf.measurements.point_to_plane_terms with this attachment)
     cols = F[face]
-    vals = bary * np.matmul(Nd[cols], nf[:, :, None])[:, :, 0]
+    # n_f . N_k for the three vertices of every front triangle, once per triangle, not per sample
+    Nf = Nd[F[front]]  # (front, 3, 3)
+    fdots = Nf[:, :, 0] * fn[:, None, 0] + Nf[:, :, 1] * fn[:, None, 1] + Nf[:, :, 2] * fn[:, None, 2]
+    vals = bary * fdots[lf]
     # three distinct vertices per row: the CSR arrays directly, no COO sort
     H = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, n))
     meas = Measurement(H, 1.0 / sig**2, np.einsum("ij,ij->i", nf, diff))

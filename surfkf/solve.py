@@ -453,7 +453,7 @@ class MapSolver:
             )
         self._finish_hierarchy()
 
-    def _finish_hierarchy(self):
+    def _finish_hierarchy(self, smoothers: bool = True):
         """All operators in CSR, point Gauss-Seidel smoothers: the same cycle fresh and after update.
 
         pyamg keeps smoothed-aggregation coarse levels (and P, R) as BSR matrices with one block
@@ -472,8 +472,9 @@ class MapSolver:
             for attr in ("Acsr", "Acsc", "Absr"):  # cached formats of older matrices would be stale
                 if hasattr(lvl, attr):
                     delattr(lvl, attr)
-        sm = ("gauss_seidel", {"sweep": "symmetric"})
-        change_smoothers(self.ml, sm, sm)
+        if smoothers:  # pyamg's Gauss-Seidel smoothers take A when called: set once, valid after updates
+            sm = ("gauss_seidel", {"sweep": "symmetric"})
+            change_smoothers(self.ml, sm, sm)
         self.ml.coarse_solver = coarse_grid_solver(COARSE_SOLVER)
         self._cycle = VCycle(self.ml.levels)
 
@@ -510,7 +511,7 @@ class MapSolver:
             first = 1
         for i in range(first, len(levels) - 1):
             levels[i + 1].A = levels[i].R @ levels[i].A @ levels[i].P
-        self._finish_hierarchy()
+        self._finish_hierarchy(smoothers=False)
 
     def solve(self, b, x0=None, rtol=None):
         """Solve ``A x = b`` with preconditioned CG (or directly).
