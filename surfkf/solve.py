@@ -40,6 +40,7 @@ __all__ = [
     "MapSolver",
     "VCycle",
     "DiagonalGalerkin",
+    "grid_prolongation",
     "pcg",
     "DirectSolver",
     "map_system",
@@ -59,6 +60,9 @@ DIRECT_THRESHOLD = 4000
 #: unknown per near-null vector): with 500 a 10k-vertex thin plate kept 1912 coarse unknowns whose
 #: sparse LU dominated every V-cycle (2.3x slower per scan than with 100, and 2.6x the memory).
 SA_MAX_COARSE = 100
+
+#: ``method='geometric'`` coarsens until at most this many nodes remain.
+GEOMETRIC_MAX_COARSE = 1000
 
 #: Coarsest levels up to this size are factored densely (Cholesky) by :class:`VCycle`.
 DENSE_COARSE = 1500
@@ -158,6 +162,46 @@ def _relres(A, x, b) -> float:
     with np.errstate(invalid="ignore", divide="ignore"):
         r = np.where(bn > 0, rn / np.where(bn > 0, bn, 1.0), rn)
     return float(np.max(r))
+
+
+def grid_prolongation(shape) -> sp.csr_matrix:
+    """Multilinear interpolation from the every-other-node coarse grid of a regular grid.
+
+    Along each axis of ``n`` nodes the coarse grid keeps the even ones (``(n + 1) // 2``); an odd
+    fine node takes the mean of its two coarse neighbours (the last one, when ``n`` is even, its
+    left neighbour).  Axes of fewer than 3 nodes are not coarsened.  The product over the axes is
+    the tensor (Kronecker) product, in C (row-major) node order like ``numpy.indices``.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        Nodes per axis.
+
+    Returns
+    -------
+    P : (prod(shape), prod(coarse shape)) csr
+    coarse_shape : tuple of int
+    """
+    mats, coarse = [], []
+    for n in (int(v) for v in shape):
+        if n < 3:
+            mats.append(sp.identity(n, format="csr"))
+            coarse.append(n)
+            continue
+        nc = (n + 1) // 2
+        i = np.arange(n)
+        left = i // 2
+        right = np.minimum(left + (i % 2), nc - 1)
+        w = np.where((i % 2 == 1) & (right != left), 0.5, 1.0)
+        rows = np.concatenate([i, i[right != left]])
+        cols = np.concatenate([left, right[right != left]])
+        vals = np.concatenate([w, w[right != left]])
+        mats.append(sp.csr_matrix((vals, (rows, cols)), shape=(n, nc)))
+        coarse.append(nc)
+    P = mats[0]
+    for M in mats[1:]:
+        P = sp.kron(P, M, format="csr")
+    return P.tocsr(), tuple(coarse)
 
 
 class DiagonalGalerkin:
@@ -340,9 +384,10 @@ class MapSolver:
     ----------
     A : (n, n) sparse SPD matrix
         System matrix, e.g. ``K + H^T R^-1 H`` (eq. 12).
-    method : {'auto', 'rs', 'sa', 'direct'}
+    method : {'auto', 'rs', 'sa', 'direct', 'geometric'}
         ``'rs'``: classical (Ruge-Stuben) AMG.  ``'sa'``: smoothed aggregation with near-null
-        space and energy prolongation smoothing (needed for thin plate, order 2).
+        space and energy prolongation smoothing (needed for thin plate, order 2).  ``'geometric'``:
+        regular-grid multigrid (needs ``grid_shape``; for membrane-type grid systems).
         ``'auto'``: ``'direct'`` for ``n <= DIRECT_THRESHOLD``, else ``'sa'``; for ``order == 1``
         with the constants as near-null space (``coordinates`` unused, unless
         ``near_null_space`` is given), for higher orders with ``B = [1, coordinates]``.
@@ -359,6 +404,10 @@ class MapSolver:
         Maximum CG iterations per right-hand side.
     strict : bool
         Raise :class:`~surfkf.errors.ConvergenceError` when ``rtol`` is not reached.
+    grid_shape : tuple of int, optional
+        Node counts of the regular grid the unknowns live on (C order), for
+        ``method='geometric'``: multilinear interpolation between every-other-node grids
+        (:func:`grid_prolongation`) and Galerkin coarse operators, nearly free to set up.
     fixed : (n, n) sparse, optional
         The part ``C`` of every later matrix that never changes (e.g. a prior stiffness): then
         ``update(A, lumped=x)`` takes the first coarse operator from ``C + diag(x)`` through
@@ -383,11 +432,18 @@ class MapSolver:
         maxiter: int = 500,
         strict: bool = False,
         fixed=None,
+        grid_shape=None,
     ):
         self.A = _as_square_csr(A)
         n = self.A.shape[0]
-        if method not in ("auto", "rs", "sa", "direct"):
-            raise InputError(f"method: expected 'auto', 'rs', 'sa' or 'direct', got {method!r}")
+        if method not in ("auto", "rs", "sa", "direct", "geometric"):
+            raise InputError(f"method: expected 'auto', 'rs', 'sa', 'direct' or 'geometric', got {method!r}")
+        self._grid_shape = None
+        if method == "geometric":
+            if grid_shape is None or int(np.prod(grid_shape)) != n:
+                raise InputError(f"grid_shape: method='geometric' needs the grid's node counts (product {n}), "
+                                 f"got {grid_shape!r}")
+            self._grid_shape = tuple(int(v) for v in grid_shape)
         if method == "auto":
             method = "direct" if n <= DIRECT_THRESHOLD else "sa"
             if order <= 1:
@@ -440,7 +496,9 @@ class MapSolver:
             self._direct = DirectSolver(self.A)
             self.ml = None
             return
-        if self.method == "rs":
+        if self.method == "geometric":
+            self.ml = self._geometric_hierarchy()
+        elif self.method == "rs":
             self.ml = pyamg.ruge_stuben_solver(self.A, max_coarse=500, keep=False, coarse_solver=COARSE_SOLVER)
         else:
             self.ml = pyamg.smoothed_aggregation_solver(
@@ -452,6 +510,22 @@ class MapSolver:
                 coarse_solver=COARSE_SOLVER,
             )
         self._finish_hierarchy()
+
+    def _geometric_hierarchy(self):
+        """Galerkin hierarchy of multilinear interpolations on the regular grid ``grid_shape``."""
+        from pyamg.multilevel import MultilevelSolver
+
+        levels = [MultilevelSolver.Level()]
+        levels[0].A = self.A
+        shape = self._grid_shape
+        while int(np.prod(shape)) > GEOMETRIC_MAX_COARSE and max(shape) >= 3:
+            P, shape = grid_prolongation(shape)
+            lvl = levels[-1]
+            lvl.P, lvl.R = P, P.T.tocsr()
+            nxt = MultilevelSolver.Level()
+            nxt.A = (lvl.R @ lvl.A @ P).tocsr()
+            levels.append(nxt)
+        return MultilevelSolver(levels, coarse_solver=COARSE_SOLVER)
 
     def _finish_hierarchy(self, smoothers: bool = True):
         """All operators in CSR, point Gauss-Seidel smoothers: the same cycle fresh and after update.

@@ -202,3 +202,34 @@ def test_vcycle_is_a_symmetric_positive_definite_preconditioner():
     assert np.linalg.eigvalsh(0.5 * (G + G.T)).min() > 0
     x, res = pcg(A, Y[:, 0], M, rtol=1e-10)
     assert res[-1] <= 1e-10 * np.linalg.norm(Y[:, 0]) and np.linalg.norm(A @ x - Y[:, 0]) <= 1e-9 * np.linalg.norm(Y[:, 0])
+
+
+def test_grid_prolongation_interpolates_linear_fields_exactly():
+    from surfkf.solve import grid_prolongation
+
+    for shape in [(9, 8, 5), (7,), (6, 2)]:
+        P, cs = grid_prolongation(shape)
+        assert P.shape == (int(np.prod(shape)), int(np.prod(cs)))
+        fine = np.indices(shape).reshape(len(shape), -1).T.astype(float)
+        coarse = np.indices(cs).reshape(len(cs), -1).T.astype(float)
+        coarse = coarse * np.where(np.array(shape) >= 3, 2.0, 1.0)  # coarse node k sits at fine index 2k
+        f = 1.0 + coarse @ np.arange(1, len(shape) + 1)
+        expect = 1.0 + fine @ np.arange(1, len(shape) + 1)
+        inner = np.all(fine <= (np.array(shape) - 1 - (np.array(shape) % 2 == 0)), axis=1)  # not the extrapolated end
+        assert np.allclose((P @ f)[inner], expect[inner])
+        assert np.allclose(P @ np.ones(P.shape[1]), 1.0)  # partition of unity
+
+
+def test_geometric_multigrid_solves_a_screened_grid_membrane():
+    from surfkf.grid_energy import membrane_energy_grid
+
+    rng = np.random.default_rng(3)
+    shape = (33, 30, 17)
+    n = int(np.prod(shape))
+    A = (membrane_energy_grid(shape) + sp.diags(rng.uniform(0.0, 0.5, n) * (rng.random(n) < 0.1) + 1e-3)).tocsr()
+    b = rng.standard_normal(n)
+    x, info = MapSolver(A, method="geometric", grid_shape=shape, rtol=1e-10).solve(b)
+    assert info.converged and info.iterations < 40
+    assert np.linalg.norm(x - spd_solve(A, b)) <= 1e-7 * np.linalg.norm(x)
+    with pytest.raises(InputError, match="grid_shape"):
+        MapSolver(A, method="geometric", grid_shape=(3, 3))
