@@ -273,17 +273,26 @@ def _interrupts_raise():
 
 
 def _without_open3d_ml() -> None:
-    """Keep ``import open3d`` from importing Open3D-ML, which surfkf never uses.
+    """Keep ``import open3d`` from importing the parts surfkf never uses.
 
     open3d 0.19's ``__init__`` ends with ``import open3d.ml``, whose datasets import
-    scikit-learn: 1.1 s of the 2.1 s import, paid by every command.  A placeholder module in
-    its place (only in this process, only if open3d is not loaded yet) skips it; everything
-    surfkf calls (geometry, t.geometry, pipelines, io) is untouched.
+    scikit-learn (1.1 s of the 2.1 s import), and its visualization package imports the plotly
+    viewer and with it dash (0.6 s); every command paid for both.  Placeholder modules in their
+    place (only in this process, only if open3d is not loaded yet) skip them; everything surfkf
+    calls (geometry, t.geometry, pipelines, io) is untouched.
     """
     import types
 
-    if "open3d" not in sys.modules and "open3d.ml" not in sys.modules:
-        sys.modules["open3d.ml"] = types.ModuleType("open3d.ml", "Open3D-ML, not loaded by the surfkf command line")
+    if "open3d" in sys.modules:
+        return
+
+    def unavailable(*_args, **_kwargs):
+        raise RuntimeError("open3d's plotly viewer is not loaded by the surfkf command line")
+
+    sys.modules.setdefault("open3d.ml", types.ModuleType("open3d.ml", "Open3D-ML, not loaded by surfkf"))
+    plotly = types.ModuleType("open3d.visualization.draw_plotly", "not loaded by surfkf")
+    plotly.draw_plotly = plotly.draw_plotly_server = unavailable
+    sys.modules.setdefault("open3d.visualization.draw_plotly", plotly)
 
 
 def main(argv=None) -> int:

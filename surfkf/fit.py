@@ -113,7 +113,7 @@ def isolated_points(P: np.ndarray, k: int = 8, factor: float = 3.0, subset=None)
     Q = P if subset is None else P[subset]
     if P.shape[0] <= k or Q.shape[0] == 0:
         return np.zeros(Q.shape[0], bool)
-    dk = cKDTree(P).query(Q, k=k + 1)[0][:, -1]
+    dk = cKDTree(P).query(Q, k=k + 1, workers=-1)[0][:, -1]
     return dk > factor * np.median(dk)
 
 

@@ -175,7 +175,7 @@ def point_areas(points, k: int = 10) -> np.ndarray:
     P = as_points(points)
     if P.shape[0] <= k:
         raise InputError(f"points: need more than {k} points to estimate their spacing, got {P.shape[0]}")
-    r = cKDTree(P).query(P, k=k + 1)[0][:, -1]
+    r = cKDTree(P).query(P, k=k + 1, workers=-1)[0][:, -1]
     a = np.pi * r**2 / k
     med = np.median(a)
     return np.clip(a, 0.25 * med, 4.0 * med)

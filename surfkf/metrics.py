@@ -386,7 +386,7 @@ def compare_points_to_mesh(points, V_gt, F_gt, *, n_samples: int = 200_000, thre
     acc = closest_points(P, V_gt, F_gt)
     d_acc = acc.distances if mask is None else acc.distances[mask[acc.faces]]
     S_gt = sample_surface(V_gt, F_gt if mask is None else F_gt[mask], n, rng)
-    d_comp, _ = cKDTree(P).query(S_gt.points)
+    d_comp, _ = cKDTree(P).query(S_gt.points, workers=-1)
     return distance_summary(d_acc, d_comp, t)
 
 

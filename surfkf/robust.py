@@ -229,9 +229,10 @@ class ParameterEstimate:
 
 @functools.lru_cache(maxsize=None)
 def _chi_median(dim: int) -> float:
-    from scipy.stats import chi  # a frozen scipy distribution costs ~1 ms: computed once per dim
+    """Median of the chi distribution with ``dim`` degrees of freedom (chi^2 median, square-rooted)."""
+    from scipy.special import gammaincinv  # scipy.stats would cost 0.5 s to import
 
-    return float(chi(dim).median())
+    return float(np.sqrt(2.0 * gammaincinv(0.5 * dim, 0.5)))
 
 
 def _bounds(b, name):

@@ -358,7 +358,7 @@ def _neighbourhoods(mesh: TriMesh, att, k: int) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     tree = cKDTree(mesh.V[mesh.F].mean(axis=1))
-    _, idx = tree.query(att.points, k=k)
+    _, idx = tree.query(att.points, k=k, workers=-1)
     idx = np.asarray(idx, dtype=np.int64).reshape(len(att), k)
     has = (idx == att.face[:, None]).any(axis=1)
     idx[~has, -1] = att.face[~has]
