@@ -260,11 +260,17 @@ def _raise_interrupted(signum, _frame):
 
 @contextlib.contextmanager
 def _interrupts_raise():
-    """SIGINT and SIGTERM raise :class:`~surfkf.errors.Interrupted` while the command runs."""
+    """SIGINT and SIGTERM raise :class:`~surfkf.errors.Interrupted` while the command runs.
+
+    A signal the caller ignores (``SIG_IGN``: a background job, ``trap '' INT``) stays ignored.
+    """
+    old = {}
     try:
-        old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGINT, signal.SIGTERM)}
+        for s in (signal.SIGINT, signal.SIGTERM):
+            if signal.getsignal(s) is not signal.SIG_IGN:
+                old[s] = signal.signal(s, _raise_interrupted)
     except ValueError:  # not the main thread: leave the handlers alone
-        old = {}
+        pass
     try:
         yield
     finally:
@@ -279,7 +285,8 @@ def _without_open3d_ml() -> None:
     scikit-learn (1.1 s of the 2.1 s import), and its visualization package imports the plotly
     viewer and with it dash (0.6 s); every command paid for both.  Placeholder modules in their
     place (only in this process, only if open3d is not loaded yet) skip them; everything surfkf
-    calls (geometry, t.geometry, pipelines, io) is untouched.
+    calls (geometry, t.geometry, pipelines, io) is untouched.  Only for the console script
+    (``main()`` without ``argv``): an embedding process keeps its open3d whole.
     """
     import types
 
@@ -297,7 +304,8 @@ def _without_open3d_ml() -> None:
 
 def main(argv=None) -> int:
     """Entry point of the ``surfkf`` console script; returns the exit code."""
-    _without_open3d_ml()
+    if argv is None:  # the console script or ``python -m surfkf``: this process is ours
+        _without_open3d_ml()
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = os.environ.get("SURFKF_DEBUG") == "1"

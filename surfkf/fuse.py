@@ -69,13 +69,19 @@ GATE_SIGMAS = 20.0
 GATE_EDGES = 4.0
 
 
-def _blas_single_thread(method):
-    """Run a frame with one BLAS thread.
+def _frame(method):
+    """A filter frame: all or nothing, with one BLAS thread.
 
-    A frame is sparse mat-vecs, Gauss-Seidel sweeps and vector operations on ``n`` values;
-    OpenBLAS threads for the few dense calls among them (dot products, small factorizations)
-    then spin and take the CPU from the single-threaded rest: 25 % of a 40k-vertex depth frame
-    on 2 cores (``scripts/bench_fuse_speed.py``).  threadpoolctl restores the setting on exit.
+    If the frame raises -- bad input, or an interrupt (``surfkf.errors.Interrupted``,
+    ``KeyboardInterrupt``) in the middle of its update -- the fuser is put back exactly as it was
+    before the frame (filter state, time, frame count, subsampling seed), so a checkpoint
+    written afterwards resumes *at* that frame instead of silently skipping it.
+
+    One BLAS thread: a frame is sparse mat-vecs, Gauss-Seidel sweeps and vector operations on
+    ``n`` values; OpenBLAS threads for the few dense calls among them (dot products, small
+    factorizations) then spin and take the CPU from the single-threaded rest: 25 % of a
+    40k-vertex depth frame on 2 cores (``scripts/bench_fuse_speed.py``).  threadpoolctl restores
+    the setting on exit.
     """
     from functools import wraps
 
@@ -85,8 +91,13 @@ def _blas_single_thread(method):
             from threadpoolctl import ThreadpoolController
 
             self._threads = ThreadpoolController()
-        with self._threads.limit(limits=1, user_api="blas"):
-            return method(self, *args, **kwargs)
+        saved = self._frame_state()
+        try:
+            with self._threads.limit(limits=1, user_api="blas"):
+                return method(self, *args, **kwargs)
+        except BaseException:
+            self._restore_frame_state(saved)
+            raise
 
     return wrapper
 
@@ -256,6 +267,8 @@ class Fuser:
         accuracy (``scripts/bench_fuse_speed.py``).  An open patch keeps ``{1, x, y, z}``: a
         nearly flat one has ``N`` ~ constant, and its free fields are the tilts ``x, y``.
         """
+        if prior_order(self.settings.prior) <= 1:
+            return {}  # a membrane: the constants (MapSolver's own choice), a third of the setup
         if not self.template.is_closed:
             return dict(coordinates=self.X0)
         U, sv, _ = np.linalg.svd(self.N, full_matrices=False)
@@ -301,7 +314,7 @@ class Fuser:
             meas = point_to_plane_terms(mesh, P, s, att, self.N)
         return meas
 
-    @_blas_single_thread
+    @_frame
     def step(self, points, sigma, t: float, *, index: int | None = None) -> FrameStats:
         """Predict to time ``t`` and fuse one frame of world-frame points.
 
@@ -341,7 +354,7 @@ class Fuser:
         self._iterated_update(linearize, stats)
         return self._finish(stats, t0)
 
-    @_blas_single_thread
+    @_frame
     def step_depth(self, depth, intrinsics, pose, sigma, t: float, *, index: int | None = None,
                    samples_per_face: int = SAMPLES_PER_FACE, bilinear: bool = True,
                    gate: float | None = None) -> FrameStats:
@@ -412,6 +425,20 @@ class Fuser:
         return self._finish(stats, t0)
 
     # -- the shared parts of a frame ----------------------------------------------------------
+    def _frame_state(self):
+        kf = None if self.kf is None else self.kf.snapshot()
+        return (kf, self.time, self.frames_done, self._rng.bit_generator.state,
+                self.lam, getattr(self, "process_noise", None))
+
+    def _restore_frame_state(self, saved) -> None:
+        kf, self.time, self.frames_done, rng_state, lam, q = saved
+        self._rng.bit_generator.state = rng_state
+        if kf is None:  # the failed frame was the one that built the filter
+            self.kf, self.lam = None, None
+            return
+        self.lam, self.process_noise = lam, q
+        self.kf.restore(kf)
+
     def _check_time(self, t) -> float:
         t = float(t)
         if not np.isfinite(t):

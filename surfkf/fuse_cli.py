@@ -141,6 +141,14 @@ def _write_surface(path: Path, fuser, variance_method: str) -> None:
 
 
 def run_fuse(args) -> int:
+    """``surfkf fuse``: returns the exit code (130 after an interrupt, with a checkpoint written)."""
+    from .cli import _interrupts_raise
+
+    with _interrupts_raise():  # SIGINT/SIGTERM -> Interrupted, also when called without main()
+        return _run_fuse(args)
+
+
+def _run_fuse(args) -> int:
     from .cli import Progress, _log
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json

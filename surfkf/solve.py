@@ -221,7 +221,9 @@ class DiagonalGalerkin:
     """
 
     def __init__(self, C, P):
-        P = _sorted_csr(P)
+        P = sp.csr_matrix(P, copy=True)
+        P.eliminate_zeros()  # a stored zero would index a pattern entry that P^T P does not have
+        P.sort_indices()
         n, nc = P.shape
         PtCP = _sorted_csr((P.T @ _as_square_csr(C, "C") @ P).tocsr())
         # pattern: union of P^T C P and P^T P (entries fed by the diagonal alone)
@@ -570,6 +572,11 @@ class MapSolver:
         A = _as_square_csr(A)
         if A.shape != self.A.shape:
             raise InputError(f"update: expected shape {self.A.shape}, got {A.shape}")
+        x = None
+        if lumped is not None:  # validated before anything changes
+            x = np.asarray(lumped, dtype=np.float64)
+            if x.shape != (A.shape[0],) or not np.isfinite(x).all() or (x < 0).any():
+                raise InputError(f"lumped: expected ({A.shape[0]},) finite non-negative values, got shape {x.shape}")
         self.A = A
         if self.method == "direct":
             self._direct = DirectSolver(A)
@@ -577,10 +584,7 @@ class MapSolver:
         levels = self.ml.levels
         levels[0].A = A
         first = 0
-        if lumped is not None and self._galerkin is not None:
-            x = np.asarray(lumped, dtype=np.float64)
-            if x.shape != (A.shape[0],) or not np.isfinite(x).all() or (x < 0).any():
-                raise InputError(f"lumped: expected ({A.shape[0]},) finite non-negative values, got shape {x.shape}")
+        if x is not None and self._galerkin is not None:
             levels[1].A = self._galerkin(x)
             first = 1
         for i in range(first, len(levels) - 1):

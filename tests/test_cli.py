@@ -331,3 +331,12 @@ def test_cli_does_not_load_open3d_ml(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "False"
+
+
+def test_an_ignored_sigint_stays_ignored():
+    code = ("import signal\nfrom surfkf.cli import _interrupts_raise\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+            "with _interrupts_raise():\n    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN\n"
+            "    assert signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL\n"
+            "assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL\nprint('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr

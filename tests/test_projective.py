@@ -162,3 +162,42 @@ def test_empty_depth_image_is_a_frame_without_data():
         fu.step_depth(empty, K_, fr.camera.pose, 1e-3, 1.0)  # back in time
     with pytest.raises(InputError):
         fu.step_depth(np.zeros((3, 3)), K_, fr.camera.pose, 1e-3, 3.0)
+
+
+@pytest.mark.parametrize("fail_at", [0, 2])
+def test_a_frame_interrupted_mid_update_leaves_the_fuser_as_before(fail_at):
+    """All or nothing: after an interrupt inside frame k, resuming at k equals the uninterrupted run."""
+    from surfkf.errors import Interrupted
+
+    seq, template, _ = _clean_sequence()
+    frames = seq.frames[:4]
+
+    def run(fu, frs):
+        for fr in frs:
+            fu.step_depth(fr.scan.depth, fr.camera.intrinsics, fr.camera.pose, 2e-4, fr.time)
+
+    ref = Fuser(template)
+    run(ref, frames)
+    fu = Fuser(template)
+    run(fu, frames[:fail_at])
+    import surfkf.kalman as kalman
+
+    orig = kalman.InformationKalmanFilter.update
+    calls = []
+
+    def boom(self, *a, **k):
+        calls.append(1)
+        orig(self, *a, **k)  # half-way: the filter has changed ...
+        raise Interrupted(2)  # ... when the signal lands
+
+    kalman.InformationKalmanFilter.update = boom
+    try:
+        with pytest.raises(Interrupted):
+            run(fu, frames[fail_at:fail_at + 1])
+    finally:
+        kalman.InformationKalmanFilter.update = orig
+    assert calls and fu.frames_done == fail_at
+    resumed = Fuser(template)
+    resumed.load_state(fu.state_arrays())
+    run(resumed, frames[fail_at:])
+    np.testing.assert_array_equal(resumed.vertices(), ref.vertices())

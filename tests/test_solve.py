@@ -233,3 +233,27 @@ def test_geometric_multigrid_solves_a_screened_grid_membrane():
     assert np.linalg.norm(x - spd_solve(A, b)) <= 1e-7 * np.linalg.norm(x)
     with pytest.raises(InputError, match="grid_shape"):
         MapSolver(A, method="geometric", grid_shape=(3, 3))
+
+
+def test_diagonal_galerkin_ignores_stored_zeros_of_p():
+    rng = np.random.default_rng(5)
+    C = sp.random(30, 30, density=0.2, random_state=1)
+    C = (C @ C.T + sp.identity(30)).tocsr()
+    P = sp.random(30, 7, density=0.3, random_state=2).tocsr()
+    P.data[::3] = 0.0  # explicit zeros in the stored pattern
+    G = DiagonalGalerkin(C, P)
+    assert G._Tt.indices.min() >= 0
+    x = rng.uniform(0, 2, 30)
+    ref = (P.T @ (C + sp.diags(x)) @ P).toarray()
+    assert np.abs(G(x).toarray() - ref).max() <= 1e-12 * np.abs(ref).max()
+
+
+def test_rejected_update_changes_nothing():
+    K, H, d, X, rng = _problem(order=2)
+    A1, _ = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A1, method="sa", coordinates=X, fixed=K)
+    A2, _ = map_system(K, H, rng.uniform(0.5, 4.0, H.shape[0]), d)
+    before = s.A
+    with pytest.raises(InputError):
+        s.update(A2, lumped=np.full(A2.shape[0], np.nan))
+    assert s.A is before and s.ml.levels[0].A is before
