@@ -46,8 +46,8 @@ MC_VERTICES_PER_CELL_AREA = 1.5
 #: Grid cells across the data: by default (shape fidelity), and at most (for fine meshes).
 DEFAULT_CELLS, MAX_CELLS = 80, 128
 
-__all__ = ["IndicatorField", "taubin_smooth", "edge_differences", "splat_normals", "indicator_field", "level_set_mesh",
-           "implicit_template", "point_areas"]
+__all__ = ["IndicatorField", "taubin_smooth", "edge_differences", "edge_laplacian", "edge_divergence", "splat_normals",
+           "indicator_field", "level_set_mesh", "implicit_template", "point_areas"]
 
 
 @dataclass(frozen=True)
@@ -122,6 +122,74 @@ def edge_differences(shape) -> sp.csr_matrix:
         mats[k] = sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n), format="csr")
         blocks.append(sp.kron(sp.kron(mats[0], mats[1]), mats[2], format="csr"))
     return sp.vstack(blocks, format="csr")
+
+
+def edge_laplacian(shape, diagonal=None) -> sp.csr_matrix:
+    """``G^T G + diag(diagonal)`` for ``G = edge_differences(shape)``, built from its 7 diagonals.
+
+    The graph Laplacian of the grid (free boundaries): 2 per axis in the interior, 1 at an
+    axis' first and last node, -1 to each axis neighbour.  The same matrix as the product, in
+    a tenth of the time (no ``G``, no sparse product).
+
+    Parameters
+    ----------
+    shape : (3,) int
+    diagonal : (prod(shape),) float64, optional
+
+    Returns
+    -------
+    L : (n, n) csr_matrix, float64
+    """
+    shape = tuple(int(v) for v in shape)
+    n = int(np.prod(shape))
+    idx = np.indices(shape).reshape(len(shape), -1)
+    strides = [int(np.prod(shape[k + 1:])) for k in range(len(shape))]
+    diag = np.zeros(n) if diagonal is None else np.array(diagonal, dtype=np.float64)
+    offsets, data = [0], [diag]
+    for k, st in enumerate(strides):
+        has_next = idx[k] < shape[k] - 1  # the edge (i, i + e_k) exists
+        diag += has_next
+        diag[st:] += has_next[:-st]  # ... and counts at its other end too
+        # dia_matrix stores the super-diagonal of offset st at column j: entry (j - st, j)
+        sup = np.zeros(n)
+        sup[st:] = -has_next[:-st].astype(float)
+        sub = -has_next.astype(float)  # sub-diagonal at column j: entry (j + st, j)
+        offsets += [st, -st]
+        data += [sup, sub]
+    return sp.dia_matrix((np.array(data), offsets), shape=(n, n)).tocsr()
+
+
+def edge_divergence(shape, g) -> np.ndarray:
+    """``G^T g`` for ``G = edge_differences(shape)`` without forming ``G``.
+
+    Parameters
+    ----------
+    shape : (3,) int
+    g : (n_edges,) float64
+        Edge values in the row order of :func:`edge_differences`.
+
+    Returns
+    -------
+    (prod(shape),) float64
+    """
+    shape = tuple(int(v) for v in shape)
+    n_edges = sum(int(np.prod(shape)) // shape[k] * (shape[k] - 1) for k in range(len(shape)))
+    if np.size(g) != n_edges:
+        raise InputError(f"g: expected {n_edges} edge values for shape {shape}, got {np.size(g)}")
+    out = np.zeros(shape)
+    start = 0
+    for k in range(len(shape)):
+        st = list(shape)
+        st[k] -= 1
+        m = int(np.prod(st))
+        gk = np.asarray(g[start:start + m], dtype=np.float64).reshape(st)
+        start += m
+        lo = [slice(None)] * len(shape)
+        hi = [slice(None)] * len(shape)
+        lo[k], hi[k] = slice(0, shape[k] - 1), slice(1, shape[k])
+        out[tuple(lo)] -= gk  # (G f)_e = f_j - f_i: the edge's start node gets -g
+        out[tuple(hi)] += gk
+    return out.ravel()
 
 
 def _trilinear(shape, origin, h, P):
@@ -228,7 +296,6 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     origin = lo - margin * h
     shape = tuple(int(s) for s in np.ceil((hi - lo) / h).astype(int) + 2 * margin + 1)
     n = int(np.prod(shape))
-    G = edge_differences(shape)
     g = splat_normals(P, N, a, shape, origin, h)
     W = _trilinear(shape, origin, h, P)
     wa = screening * a / h**2
@@ -238,8 +305,8 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     for k in range(3):
         on_b |= (idx[k] == 0) | (idx[k] == shape[k] - 1)
     bw = boundary * on_b.astype(float)
-    A = (G.T @ G + W.T @ sp.diags(wa) @ W + sp.diags(bw)).tocsr()
-    b = G.T @ g + W.T @ (wa * 0.5) + bw
+    A = (edge_laplacian(shape, bw) + W.T @ sp.diags(wa) @ W).tocsr()  # G^T G + W^T diag(wa) W + diag(bw)
+    b = edge_divergence(shape, g) + W.T @ (wa * 0.5) + bw
     x0 = np.ones(n)
     # Regular-grid multigrid: a membrane plus a diagonal, so multilinear interpolation is all the
     # coarsening it needs; 0.36 s to set up where classical AMG took 3.4 s (640k nodes), same CG

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from surfkf.errors import InputError
 from surfkf.grid_energy import membrane_energy_grid
@@ -161,3 +162,19 @@ def test_thin_plate_smoothing_keeps_a_closed_surface_membrane_would_shrink_it():
     r_m = np.linalg.norm(prior_smoothed(T, ell, "membrane").V, axis=1).mean()
     assert abs(r_tp - 0.1) < 2e-4  # measured 0.07 mm of 100
     assert 0.1 - r_m > 10 * (0.1 - r_tp)  # the membrane low-pass is a curvature flow
+
+
+def test_edge_laplacian_and_divergence_equal_the_products_with_g():
+    from surfkf.implicit import edge_divergence, edge_laplacian
+
+    rng = np.random.default_rng(2)
+    for shape in [(4, 5, 6), (2, 3, 7), (5, 2, 2)]:
+        G = edge_differences(shape)
+        n = int(np.prod(shape))
+        d = rng.uniform(0, 1, n)
+        L = edge_laplacian(shape, d)
+        assert abs(L - (G.T @ G + sp.diags(d))).max() < 1e-14
+        g = rng.standard_normal(G.shape[0])
+        np.testing.assert_allclose(edge_divergence(shape, g), G.T @ g, atol=1e-12)
+    with pytest.raises(InputError):
+        edge_divergence((3, 3, 3), np.zeros(5))
