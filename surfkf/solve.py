@@ -71,8 +71,6 @@ DENSE_COARSE = 1500
 #: about 170 per vertex for a thin plate's 4 near-null vectors); larger problems recompute the
 #: triple product on every update instead.
 GALERKIN_MAX_ENTRIES = 20_000_000
-#: Coarse pattern positions are looked up in a dense table while ``n_c^2`` is at most this.
-GALERKIN_TABLE = 16_000_000
 
 #: :func:`pcg` recomputes the residual from ``A`` every this many iterations.
 PCG_RECOMPUTE = 8
@@ -234,24 +232,24 @@ class DiagonalGalerkin:
         # C's coarse data placed in Z's pattern
         ckeys = np.repeat(np.arange(nc, dtype=np.int64), np.diff(PtCP.indptr)) * nc + PtCP.indices
         self.c_data = np.zeros(Z.nnz)
-        np.add.at(self.c_data, np.searchsorted(zkeys, ckeys), PtCP.data)
+        self.c_data[np.searchsorted(zkeys, ckeys)] = PtCP.data  # canonical: no duplicates
         # T^T: row i holds, for every pair (a, b) of fine row i's nonzeros, p_ia p_ib at the
         # position of (a, b) in Z.  Rows are grouped by their nonzero count c, so each group's
         # pairs are one (rows, c, c) broadcast; T^T is assembled in CSR directly (no sort).
         cnt = np.diff(P.indptr).astype(np.int64)
-        lookup = None
-        if nc * nc <= GALERKIN_TABLE:
-            lookup = np.full(nc * nc, -1, dtype=np.int64)
-            lookup[zkeys] = np.arange(Z.nnz)
+        # position of entry (a, b) in Z's data: a matrix on Z's pattern holding 1 + position,
+        # read by fancy indexing (a binary search per row in compiled code)
+        where = sp.csr_matrix((np.arange(1, Z.nnz + 1, dtype=np.float64), Z.indices, Z.indptr), shape=Z.shape)
         pos = np.empty(int(np.sum(cnt * cnt)), dtype=np.int64)
         val = np.empty(pos.size)
         start = np.cumsum(cnt * cnt) - cnt * cnt
         for c in np.unique(cnt[cnt > 0]):
             rows = np.flatnonzero(cnt == c)
             at = P.indptr[rows][:, None] + np.arange(c)  # (r, c) positions in P
-            keys = (P.indices[at].astype(np.int64) * nc)[:, :, None] + P.indices[at][:, None, :]
+            ka = np.broadcast_to(P.indices[at][:, :, None], (rows.size, c, c)).ravel()
+            kb = np.broadcast_to(P.indices[at][:, None, :], (rows.size, c, c)).ravel()
             out = (start[rows][:, None] + np.arange(c * c)).ravel()
-            pos[out] = lookup[keys.ravel()] if lookup is not None else np.searchsorted(zkeys, keys.ravel())
+            pos[out] = np.asarray(where[ka, kb]).ravel().astype(np.int64) - 1
             val[out] = (P.data[at][:, :, None] * P.data[at][:, None, :]).ravel()
         indptr = np.concatenate([[0], np.cumsum(cnt * cnt)])
         self._Tt = sp.csr_matrix((val, pos, indptr), shape=(n, Z.nnz))
