@@ -190,6 +190,12 @@ class FrameStats:
     linearizations: int = 0
     solver_iterations: int = 0
     seconds: float = 0.0
+    #: The contaminated-Gaussian sensor model of the frame (eq. 35), estimated from its residuals
+    #: at the frame's first linearization (``outliers='auto'``): inlier sigma / stated sigma, and
+    #: the outlier probability.  While the surface has not reached the data (the first frames)
+    #: the scale also holds the misfit.
+    noise_scale: float = float("nan")
+    outlier_fraction: float = float("nan")
 
 
 class Fuser:
@@ -482,6 +488,10 @@ class Fuser:
                 # the sensor model is estimated at the first linearization of the frame only:
                 # re-linearizing moves the attachments, not the sensor's statistics
                 w, stats.outliers_rejected, robust = self._robust_weights(meas, s, robust if it else None)
+                if robust is not None:
+                    stats.noise_scale, _, stats.outlier_fraction = (float(v) for v in robust)
+                elif isinstance(self.settings.outliers, float):
+                    stats.noise_scale, stats.outlier_fraction = 1.0, float(self.settings.outliers)
             rows_per_point = meas.m // len(s)
             Rinv = meas.Rinv * w * (np.repeat(scale, rows_per_point) if np.ndim(scale) else scale)
             if it == 0:

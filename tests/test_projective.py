@@ -201,3 +201,18 @@ def test_a_frame_interrupted_mid_update_leaves_the_fuser_as_before(fail_at):
     resumed.load_state(fu.state_arrays())
     run(resumed, frames[fail_at:])
     np.testing.assert_array_equal(resumed.vertices(), ref.vertices())
+
+
+def test_frame_statistics_report_the_estimated_sensor_model():
+    seq, template, _ = _clean_sequence()
+    fu = Fuser(template)
+    rows = [fu.step_depth(fr.scan.depth, fr.camera.intrinsics, fr.camera.pose, 2e-4, fr.time) for fr in seq.frames]
+    for st in rows:
+        assert st.noise_scale >= 1.0  # the stated sigma is a floor (robust.estimate_parameters)
+        assert 0.0 < st.outlier_fraction <= 0.5
+    # the first frame's residuals hold the template's 2 mm misfit (10 sigma); as the surface
+    # reaches the data the estimate falls toward the sensor's own (plus this coarse mesh's chords)
+    assert rows[0].noise_scale > 5.0 and rows[-1].noise_scale < rows[0].noise_scale / 2
+    off = Fuser(template, FuseSettings(outliers="off")).step_depth(
+        seq.frames[0].scan.depth, seq.frames[0].camera.intrinsics, seq.frames[0].camera.pose, 2e-4, 0.0)
+    assert np.isnan(off.noise_scale) and np.isnan(off.outlier_fraction)
