@@ -147,7 +147,8 @@ def main(argv=None) -> int:
             Vr, sec, lin = run_fuser(tm, seq, args.sigma, mode, settings, depth_options)
             ch, f1 = score(Vr, tm.F, V, F, n_samples)
             rows.append((mode, tm.n_vertices, f"edge {voxel * 1e3:.2f} mm", sec.mean(), sec.mean() / t_tsdf, ch, f1,
-                         f"median {np.median(sec):.3f} s, {lin.mean():.2f} lin/frame"))
+                         f"median frame {np.median(sec):.3f} s = {np.median(sec) / t_tsdf:.2f}x TSDF, first frame "
+                         f"(builds the filter) {sec[0]:.3f} s, {lin.mean():.2f} lin/frame"))
     print(f"\nblob(6), {views} views 640x480, sigma {args.sigma * 1e3:g} mm, {args.outliers:.0%} outliers; "
           f"settings {kw or 'defaults'}; step_depth {depth_options}\n")
     print("| method | vertices | spacing | s / frame | x TSDF | chamfer (mm) | F@1mm | notes |")
