@@ -120,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--report", metavar="REPORT.json", default=None, help="also write fit statistics as JSON")
     pf.add_argument("--max-iterations", type=int, default=60)
     pf.add_argument("--no-variance", action="store_true", help="skip the posterior variance")
+    pf.add_argument("--calibrated-variance", action="store_true",
+                    help="write a calibrated per-vertex mean squared error as 'variance' instead of diag(A^-1): "
+                         "noise part at the noise scale estimated from the residuals, plus the discretization "
+                         "offset and the prior's pull (surfkf.calibration; docs/uncertainty.md)")
     _add_model_options(pf)
     pf.set_defaults(func=_cmd_fit)
 
@@ -240,7 +244,14 @@ def _cmd_fit(args) -> int:
             args, f"  iteration {i}: residual RMS {st['residual_rms'] * 1e3:.3f} mm, step {st['step_rms'] * 1e3:.3f} mm")),
     )
     props = {}
-    if not args.no_variance:
+    calibration = None
+    if args.calibrated_variance and not args.no_variance:
+        from .calibration import calibrated_fit_variance
+
+        cal = calibrated_fit_variance(res, P, s)
+        props["variance"] = cal.variance
+        calibration = dict(noise_scale=float(cal.noise_scale), data_parameters=float(cal.gamma))
+    elif not args.no_variance:
         props["variance"] = res.normal_variance()
     write_mesh_ply(out, res.V, res.F, props or None)
     seconds = time.perf_counter() - t0
@@ -250,6 +261,8 @@ def _cmd_fit(args) -> int:
             command="fit", inputs=[str(i) for i in args.inputs], n_points=int(P.shape[0]),
             n_dropped_nonfinite=int(dropped), settings=res.settings, converged=res.converged,
             energy=res.energy, iterations=res.iterations, seconds=seconds,
+            variance="off" if args.no_variance else ("calibrated" if calibration else "posterior"),
+            calibration=calibration,
         ))
     return 0
 

@@ -340,3 +340,25 @@ def test_an_ignored_sigint_stays_ignored():
             "assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL\nprint('ok')")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr
+
+
+def test_fit_calibrated_variance_tracks_the_true_error(tmp_path):
+    """--calibrated-variance: the per-vertex MSE of surfkf.calibration, reported with its noise scale."""
+    cloud = _sphere_cloud(tmp_path / "cloud.npy", m=8000)  # radius 0.1 m, radial noise 0.5 mm
+    common = ["--template", "sphere", "--resolution", 642, "--sigma", 1e-3, "--quiet"]  # stated sigma: 2x too large
+    run("fit", cloud, "-o", tmp_path / "post.ply", *common, check=0)
+    run("fit", cloud, "-o", tmp_path / "cal.ply", *common, "--calibrated-variance", "--report", tmp_path / "r.json",
+        check=0)
+    post = read_mesh_data(tmp_path / "post.ply").vertex_properties["variance"]
+    cal = read_mesh_data(tmp_path / "cal.ply")
+    var = cal.vertex_properties["variance"]
+    assert np.all(np.isfinite(var)) and np.all(var > 0)
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["variance"] == "calibrated"
+    assert 0.35 < rep["calibration"]["noise_scale"] < 0.7  # the residuals reveal sigma ~ 0.5 mm
+    # the posterior at the stated 1 mm overstates the error (all vertices within 2 sigma); the
+    # calibrated MSE -- mostly the chords' outward offset here -- is tighter and still covers it
+    err = np.linalg.norm(cal.V, axis=1) - 0.1
+    assert np.median(var) < np.median(post)
+    assert np.mean(np.abs(err) < 2 * np.sqrt(post)) == 1.0
+    assert 0.88 < np.mean(np.abs(err) < 2 * np.sqrt(var)) < 0.995
