@@ -106,8 +106,11 @@ class Problem:
     the pattern of the analysed matrix, and the multigrid gets the same matrix.
     """
 
-    def __init__(self, domain: str, size: int, energy: str, smoothing: str, seed: int = 0):
+    def __init__(self, domain: str, size: int, energy: str, smoothing: str, seed: int = 0, lumped_updates: bool = True):
         self.domain, self.size, self.energy, self.smoothing = domain, size, energy, smoothing
+        # per-scan updates take the first coarse operator from K + diag(lumped data)
+        # (MapSolver fixed/lumped); False: the full Galerkin triple product every scan
+        self.lumped_updates = bool(lumped_updates)
         self.order = ORDER[energy]
         self.seed = seed
         t = time.perf_counter()
@@ -281,10 +284,6 @@ def blas_threads(prefix: str, n: int):
     return threadpool_limits(limits={prefix: n})
 
 
-#: Per-scan updates take the first coarse operator from K + diag(lumped data) (``--no-lumped``: the
-#: full Galerkin triple product every scan).
-LUMPED = True
-
 NUMPY_BLAS = "libscipy_openblas"
 CHOLMOD_BLAS = "libopenblas"
 
@@ -296,7 +295,7 @@ def relres(A, x, b) -> float:
 def make_solver(A, prob: Problem, variant: str = "auto", rtol: float = 1e-8, maxiter: int = 300) -> MapSolver:
     if variant == "auto":
         return MapSolver(A, method="auto", order=prob.order, coordinates=prob.coordinates, rtol=rtol, maxiter=maxiter,
-                         fixed=prob.K if LUMPED else None)
+                         fixed=prob.K if prob.lumped_updates else None)
     if variant == "rs":
         return MapSolver(A, method="rs", rtol=rtol, maxiter=maxiter)
     if variant == "sa":  # the near-null space the prior's order calls for
@@ -325,7 +324,7 @@ def bench_amg(prob: Problem, scans: int, rtol: float, variant: str = "auto") -> 
     per = []
     for k in range(1, scans + 1):
         A, b, t_data = prob.scan(k)
-        lumped = prob.lumped if (LUMPED and variant == "auto") else None
+        lumped = prob.lumped if (prob.lumped_updates and variant == "auto") else None
         tu, cu, _ = timed(lambda: solver.update(A, lumped=lumped))
         ts, cs, (x, info) = timed(solver.solve, b, x0=x)
         per.append(dict(t_update=tu, cpu_update=cu, t_solve=ts, cpu_solve=cs, it=info.iterations,
@@ -441,7 +440,7 @@ def bench_pyamg_default(prob: Problem, kind: str, rtol: float, maxiter: int = 30
 
 
 def run_case(domain, size, energy, smoothing, args) -> dict:
-    prob = Problem(domain, size, energy, smoothing, seed=args.seed)
+    prob = Problem(domain, size, energy, smoothing, seed=args.seed, lumped_updates=not args.no_lumped)
     N = prob.N
     row = dict(domain=domain, size=size, label=size_label(domain, size), N=N, energy=energy, smoothing=smoothing,
                ell_over_h=SMOOTHING[smoothing], lam=prob.lam, t_prior=prob.t_prior, springs=prob.m)
@@ -637,8 +636,6 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    global LUMPED
-    LUMPED = not args.no_lumped
     sizes = [parse_size(t) for t in args.sizes.split(",") if t.strip()]
     energies = [e.strip() for e in args.energies.split(",")]
     smoothings = [s.strip() for s in args.smoothing.split(",")]

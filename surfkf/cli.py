@@ -291,7 +291,7 @@ def _interrupts_raise():
             signal.signal(s, h)
 
 
-def _without_open3d_ml() -> None:
+def _lighter_open3d() -> None:
     """Keep ``import open3d`` from importing the parts surfkf never uses.
 
     open3d 0.19's ``__init__`` ends with ``import open3d.ml``, whose datasets import
@@ -318,7 +318,7 @@ def _without_open3d_ml() -> None:
 def main(argv=None) -> int:
     """Entry point of the ``surfkf`` console script; returns the exit code."""
     if argv is None:  # the console script or ``python -m surfkf``: this process is ours
-        _without_open3d_ml()
+        _lighter_open3d()
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = os.environ.get("SURFKF_DEBUG") == "1"

@@ -292,6 +292,7 @@ class InformationKalmanFilter:
         self.K_s = _as_stiffness(K_s, "K_s")
         n = self.K_s.shape[0]
         self.n = n
+        self._Kd = None  # K_s with explicit diagonal, built on the first sparse update
         if dynamics is not None and not isinstance(dynamics, LagrangianDynamics):
             raise InputError(f"dynamics: expected LagrangianDynamics or None, got {type(dynamics).__name__}")
         if dynamics is not None and dynamics.n != n:
@@ -555,7 +556,7 @@ class InformationKalmanFilter:
 
     def _prior_plus_diagonal(self, s) -> sp.csr_matrix:
         """``K_s + diag(s)`` from a cached copy of ``K_s`` with explicit diagonal (one sparse add less)."""
-        if getattr(self, "_Kd", None) is None:
+        if self._Kd is None:
             Kd = (self.K_s + sp.identity(self.n, format="csr")).tocsr()
             Kd.sort_indices()
             row = np.repeat(np.arange(self.n), np.diff(Kd.indptr))

@@ -325,7 +325,7 @@ def test_interrupt_inside_exec_of_a_string_still_exits_130(tmp_path):
 
 def test_cli_does_not_load_open3d_ml(tmp_path):
     # Open3D-ML (datasets -> scikit-learn) is half of open3d's import time and unused by surfkf
-    code = ("import sys, surfkf.cli as c\nc._without_open3d_ml()\nimport open3d\n"
+    code = ("import sys, surfkf.cli as c\nc._lighter_open3d()\nimport open3d\n"
             "import open3d.t.geometry as g\nassert hasattr(g, 'RaycastingScene')\n"
             "print('sklearn' in sys.modules)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
