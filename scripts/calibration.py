@@ -7,7 +7,9 @@
 For every object x noise level x resolution x method it simulates 12 all-round depth scans
 (``surfkf.simulate.static_sequence``, 160 x 120 px, along-ray Gaussian noise ``sigma``), runs
 the fit (``fit_surface``; springs, point-to-plane, slippery springs) or the sequential fusion
-(``Fuser`` over the frames) with DEFAULT settings, and compares every vertex's true error --
+(``Fuser`` over the frames) with DEFAULT settings from the template the CLI would build (``surfkf
+fit``: the implicit template; ``surfkf fuse``: :func:`surfkf.fuse_template.fuse_template`, the
+implicit template low-pass filtered), normals oriented toward each camera, and compares every vertex's true error --
 its signed distance to the ground-truth surface -- with the reported standard deviation along
 the normal:
 
@@ -15,7 +17,7 @@ the normal:
 * ``cal``: :func:`surfkf.calibration.calibrated_normal_variance` (noise scale from the
   residuals, type-II ML, plus the mesh's discretization variance; see docs/uncertainty.md).
 
-Decomposition: the same pipeline on noise-free scans (same cameras, same settings) gives the
+Decomposition: the same pipeline on noise-free scans (same cameras, settings and template) gives the
 *bias* (deterministic error: discretization and prior pull); ``total - bias`` is the noise part.
 Columns: coverage at 1 and 2 reported std (ideal 0.683 / 0.954), RMS of the total / bias /
 noise error, median reported std, ``z = std(e_noise / std_raw)`` (1 when the noise part is
@@ -60,34 +62,50 @@ def simulate(V, F, sigma: float, seed: int):
 
     seq = static_sequence(V, F, 12, rng=seed, sigma=sigma)
     scans = [depth_scan_to_points(fr.scan) for fr in seq.frames]
-    return [s.points_world for s in scans], [np.maximum(s.sigma, 1e-300) for s in scans], seq
+    origins = np.array([fr.scan.camera.center for fr in seq.frames])
+    return [s.points_world for s in scans], origins, seq
 
 
-def run_fit(P, S, nominal, method, resolution):
+def cli_template(kind, P, origins, nominal, resolution):
+    """The template the CLI starts from: ``surfkf fit`` (implicit, Taubin-smoothed) or
+    ``surfkf fuse`` (:func:`surfkf.fuse_template.fuse_template`), normals toward each sensor."""
+    from surfkf.fit import isolated_points
+    from surfkf.fuse import FuseSettings
+    from surfkf.fuse_template import fuse_template
+    from surfkf.normals import oriented_normals
+    from surfkf.templates import _target_vertices, implicit_or_sphere
+
+    N = np.vstack([oriented_normals(p, origins[k] - p) for k, p in enumerate(P)])
+    Q = np.vstack(P)
+    if resolution is None:
+        resolution = _target_vertices(Q.shape[0], None)
+    if kind == "fuse":
+        return fuse_template(Q, N, FuseSettings(), origins=origins, sigma=nominal, resolution=resolution)[1]
+    keep = ~isolated_points(Q)
+    return implicit_or_sphere("auto", Q[keep], N[keep], resolution=resolution)[1]
+
+
+def run_fit(P, template, nominal, method):
     from surfkf.fit import fit_surface
 
-    res = fit_surface(np.vstack(P), np.concatenate([np.full(len(p), nominal) for p in P]),
-                      resolution=resolution, measurement=method)
-    return res
+    return fit_surface(np.vstack(P), np.concatenate([np.full(len(p), nominal) for p in P]), template,
+                       measurement=method)
 
 
-def run_fuse(P, S, nominal, resolution):
-    from surfkf.fit import fit_surface
+def run_fuse(P, template, nominal):
     from surfkf.fuse import Fuser
 
-    # as the CLI: the template is a fit to the first frames, then every frame is fused
-    tmpl = fit_surface(np.vstack(P[:3]), nominal, "sphere", resolution=resolution or int(sum(map(len, P)) / 8)).mesh
-    fuser = Fuser(tmpl)
+    fuser = Fuser(template)
     for k, p in enumerate(P):
         fuser.step(p, nominal, float(k))
     return fuser
 
 
-def estimate(kind, P, S, nominal, resolution):
+def estimate(kind, P, template, nominal):
     if kind == "fuse":
-        fu = run_fuse(P, S, nominal, resolution)
+        fu = run_fuse(P, template, nominal)
         return fu, fu.vertices(), fu.template.F
-    res = run_fit(P, S, nominal, kind, resolution)
+    res = run_fit(P, template, nominal, kind)
     return res, res.V, res.F
 
 
@@ -106,13 +124,15 @@ def one_case(obj, sigma, resolution, kind, seed, with_cal=True):
     from surfkf.uncertainty import coverage
 
     Vt, Ft = make_object(obj)
-    P, S, _ = simulate(Vt, Ft, sigma, seed)
+    P, origins, _ = simulate(Vt, Ft, sigma, seed)
     P0, _, _ = simulate(Vt, Ft, 0.0, seed)
     t0 = time.perf_counter()
-    est, V, F = estimate(kind, P, S, sigma, resolution)
+    T = cli_template(kind, P, origins, sigma, resolution)
+    est, V, F = estimate(kind, P, T, sigma)
     seconds = time.perf_counter() - t0
     var = est.normal_variance()
-    _, V0, _ = estimate(kind, P0, S, sigma, resolution)
+    # the noise-free reference starts from the same template: its error is the bias of the pipeline
+    _, V0, _ = estimate(kind, P0, T, sigma)
     e = signed_distances(V, Vt, Ft)
     e0 = signed_distances(V0, Vt, Ft) if V0.shape == V.shape else np.zeros_like(e)
     std = np.sqrt(np.maximum(var, 1e-30))

@@ -35,7 +35,15 @@ synthetic scans (``scripts/calibration.py``), ``diag(A^-1)`` is *not* the error 
 
 4. **Prior pull.**  On shapes with features at the smoothing scale the prior flattens bumps; its
    bias ``-A^-1 A_p u`` is estimated at the estimate (plug-in): ``A^-1 f_p`` with ``f_p`` the
-   prior force at the fitted surface.
+   prior force at the fitted surface.  The plug-in carries the estimate's own noise,
+   ``m = -A^-1 A_p A^-1 H^T R^-1 eps``, which is *anti*-correlated with the error (measured
+   -0.6 to -0.7 on smooth objects at 0.5 mm), so taken as it is it narrows the interval exactly
+   where the error is large (2-sigma coverage 0.909, against 0.955 without it, where the true
+   pull is negligible); on a bumpy object at a coarse mesh the true pull dominates instead (the
+   noise-free error is anti-correlated with the discretization offset).  So the plug-in is
+   shrunk toward 0 by its own noise variance ``var(m)`` (from the same exact samples),
+   positive-part James-Stein per vertex: kept where it stands out of its noise, dropped where
+   it is noise.
 
 5. **No data.**  Where no point is attached to any of a vertex's triangles the estimate is the
    prior's extrapolation and its error is what the prior part describes: there the noise term
@@ -43,7 +51,7 @@ synthetic scans (``scripts/calibration.py``), ``diag(A^-1)`` is *not* the error 
 
 So the calibrated variance is the vertex's **mean squared error along the normal**,
 
-    v_i = s^2 [A^-1 A_d A^-1]_ii + (b_i + [A^-1 f_p]_i)^2,
+    v_i = s^2 [A^-1 A_d A^-1]_ii + (b_i + shrunk [A^-1 f_p]_i)^2,
 
 with all parts returned separately.  When the bias dominates (very coarse meshes, very low
 noise) its symmetric 2-sigma interval covers more than 95 %; see docs/uncertainty.md.
@@ -72,6 +80,18 @@ __all__ = [
 ]
 
 
+#: How the prior pull enters the calibrated bias (see :func:`calibrated_normal_variance`).
+PRIOR_PULL = ("shrunk", "plugin", "off")
+#: ``c`` of the pull's shrinkage ``x max(0, 1 - c var / x^2)``.
+PULL_SHRINK = 1.0
+
+#: Rings of neighbours the discretization offset of a fitted mesh is averaged over.  Measured
+#: (scripts/calibration.py, blob0, 1 mm, 15k vertices): the correlation of the predicted offset
+#: with the error of a noise-free fit rises from 0.35 (no averaging) to 0.66 at 5 rings (fuse:
+#: 0.65 -> 0.96); the offset itself varies on the object's scale.
+DISCRETIZATION_RINGS = 5
+
+
 @dataclass
 class CalibratedVariance:
     """Result of :func:`calibrated_normal_variance`.
@@ -83,11 +103,12 @@ class CalibratedVariance:
     noise : (n,) float64
         ``s^2 diag(A^-1 A_d A^-1)``: variance of the estimate caused by the sensor noise.
     bias : (n,) float64
-        Predicted systematic error along the normal: ``discretization_offset + prior pull``.
+        Predicted systematic error along the normal: ``discretization_offset + prior_pull``.
     discretization : (n,) float64
         ``b^2``: squared discretization offset (:func:`discretization_offset`).
     prior_pull : (n,) float64
-        ``A^-1 f_p``: the offset the prior's force ``f_p`` at the estimate causes (plug-in bias).
+        ``A^-1 f_p``: the offset the prior's force ``f_p`` at the estimate causes (plug-in bias),
+        shrunk by its noise (zeros with ``prior_pull='off'``).
     posterior : (n,) float64
         ``diag(A^-1)`` as given (uncalibrated posterior variance at the nominal sigma).
     noise_scale : float
@@ -112,7 +133,7 @@ class CalibratedVariance:
 # ----------------------------------------------------------------------------- discretization
 
 
-def discretization_offset(V, F) -> np.ndarray:
+def discretization_offset(V, F, *, rings: int = 0) -> np.ndarray:
     """Signed offset of each vertex of the best piecewise-linear fit from the smooth surface.
 
     For a smooth surface ``z = 1/2 x^T S x`` over a triangle with corners ``x_k``, linear
@@ -131,6 +152,11 @@ def discretization_offset(V, F) -> np.ndarray:
         Vertices of the fitted (or any) mesh: curvature and edge lengths are taken from it.
     F : (m, 3) int64
         Triangles, counter-clockwise seen from outside.
+    rings : int
+        Average the offset over this many rings of neighbours (area-weighted).  The curvature
+        of a *fitted* mesh is rough at the vertex scale (its vertices carry the estimate's
+        noise) while the offset of the smooth surface varies on the object's scale; see
+        :data:`DISCRETIZATION_RINGS`.
 
     Returns
     -------
@@ -168,8 +194,28 @@ def discretization_offset(V, F) -> np.ndarray:
     den = np.bincount(F.ravel(), weights=np.repeat(fa, 3), minlength=n)
     mean_l2 = np.divide(num, den, out=np.zeros(n), where=den > 0)
     b = H * mean_l2 / 24.0
-    b[boundary_vertices(F)] = 0.0
+    inner = np.ones(n)
+    inner[boundary_vertices(F)] = 0.0
+    b *= inner
+    if rings > 0:
+        G = _vertex_graph(F, n)
+        w = area * inner  # area-weighted mean over the interior vertices of the neighbourhood
+        num, den = b * w, w.copy()
+        for _ in range(int(rings)):
+            num, den = G @ num, G @ den
+        b = np.divide(num, den, out=np.zeros(n), where=den > 0) * inner
     return b
+
+
+def _vertex_graph(F, n: int) -> sp.csr_matrix:
+    """0/1 adjacency of the mesh's vertices including the diagonal (one ring per product)."""
+    F = np.asarray(F)
+    i = np.concatenate([F[:, 0], F[:, 1], F[:, 2], np.arange(n)])
+    j = np.concatenate([F[:, 1], F[:, 2], F[:, 0], np.arange(n)])
+    G = sp.csr_matrix((np.ones(i.size), (i, j)), shape=(n, n))
+    G = G + G.T
+    G.data[:] = 1.0
+    return G
 
 
 # ----------------------------------------------------------------------------- noise level
@@ -258,11 +304,17 @@ def local_noise_scale(residuals, sigma, faces, F, n_vertices: int, pattern, *, g
     corners = np.asarray(F)[np.asarray(faces)[keep]].ravel()
     num = np.bincount(corners, weights=np.repeat(z2[keep], 3), minlength=n_vertices)
     cnt = np.bincount(corners, minlength=n_vertices).astype(np.float64)
+    return _local_scale(num, cnt, g, r.size, gamma, pattern, rings)
+
+
+def _local_scale(num, cnt, g: float, m: int, gamma: float, pattern, rings: int) -> np.ndarray:
+    """:func:`local_noise_scale` from the per-vertex sums of ``z^2`` (``num``) and counts."""
+    n_vertices = num.shape[0]
     G = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr), shape=pattern.shape)
     G = ((G + G.T + sp.identity(n_vertices)) > 0).astype(np.float64).tocsr()
+    num, cnt = np.asarray(num, dtype=np.float64), np.asarray(cnt, dtype=np.float64)
     for _ in range(int(rings)):
         num, cnt = G @ num, G @ cnt
-    m = r.size
     local = np.divide(num, cnt, out=np.full(n_vertices, g * g * (m - gamma) / m), where=cnt > 0)
     return np.sqrt(local * m / (m - gamma))
 
@@ -280,7 +332,8 @@ def _ring_average(pattern: sp.csr_matrix, x: np.ndarray, rings: int) -> np.ndarr
     return num / den
 
 
-def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0, posterior=None):
+def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0, posterior=None, factor=None,
+                       data_rows=None, _samples: bool = False):
     """``diag(A^-1 A_d A^-1)``: variance of the MAP estimate caused by the data noise (eq. 12).
 
     Exact ``diag(A^-1)`` (:func:`surfkf.variance.posterior_variance`) times the fraction
@@ -300,6 +353,11 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
     rng : numpy.random.Generator | int | None
     posterior : (n,) float64, optional
         ``diag(A^-1)`` if already computed.
+    factor : surfkf.sampling.LDLFactor, optional
+        Factorization of ``A`` if already computed.
+    data_rows : (H, Rinv), optional
+        The measurement rows with ``A_data = H^T diag(Rinv) H`` (``Rinv >= 0``): the samples are
+        then ``y = H^T Rinv^1/2 z`` (no factorization of ``A_data``).
 
     Returns
     -------
@@ -326,15 +384,28 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
     if posterior is None:
         posterior = posterior_variance(A, method="auto", rng=rng).variance
     posterior = np.asarray(posterior, dtype=np.float64)
-    # A_d is singular where no data touch; a negligible ridge makes it factorizable.
-    ridge = 1e-10 * max(float(Ad.diagonal().mean()), 1e-300)
-    Fd = LDLFactor((Ad + sp.diags(np.full(n, ridge))).tocsr())
-    Z = rng.standard_normal((n, int(n_samples)))
-    Y = np.asarray(Fd.L @ (np.sqrt(Fd.d)[:, None] * Z))[Fd.perm]  # covariance A_d (+ ridge)
-    X = LDLFactor(A).solve(Y)
+    rows = None
+    if data_rows is not None:
+        H, rinv = sp.csr_matrix(data_rows[0]), np.asarray(data_rows[1], dtype=np.float64).ravel()
+        if H.shape[1] != n or rinv.shape != (H.shape[0],):
+            raise InputError(f"data_rows: expected H (m, {n}) and Rinv (m,), got {H.shape} and {rinv.shape}")
+        if np.isfinite(rinv).all() and (rinv >= 0).all():
+            rows = H, rinv
+    if rows is not None:
+        H, rinv = rows
+        Y = np.asarray(H.T @ (np.sqrt(rinv)[:, None] * rng.standard_normal((H.shape[0], int(n_samples)))))
+    else:
+        # A_d is singular where no data touch; a negligible ridge makes it factorizable.
+        ridge = 1e-10 * max(float(Ad.diagonal().mean()), 1e-300)
+        Fd = LDLFactor((Ad + sp.diags(np.full(n, ridge))).tocsr())
+        Z = rng.standard_normal((n, int(n_samples)))
+        Y = np.asarray(Fd.L @ (np.sqrt(Fd.d)[:, None] * Z))[Fd.perm]  # covariance A_d (+ ridge)
+    X = (LDLFactor(A) if factor is None else factor).solve(Y)
     gamma = float(np.mean(np.einsum("ij,ij->j", X, Y)))
     mc = np.mean(X * X, axis=1)
     frac = np.clip(_ring_average(A, mc, rings) / np.maximum(_ring_average(A, posterior, rings), 1e-300), 0.0, 1.0)
+    if _samples:
+        return frac * posterior, frac, gamma, posterior, X
     return frac * posterior, frac, gamma, posterior
 
 
@@ -342,7 +413,8 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
 
 
 def calibrated_normal_variance(A, A_data, V, F, residuals, sigma, *, faces=None, prior_force=None, n_samples: int = 32,
-                               rings: int = 3, rng=0, discretization: bool = True) -> CalibratedVariance:
+                               rings: int = 3, rng=0, discretization: bool = True,
+                               prior_pull: str = "shrunk", data_rows=None) -> CalibratedVariance:
     """Calibrated mean squared error along the normal, ``s^2 [A^-1 A_d A^-1]_ii + bias_i^2``.
 
     ``bias = b + A^-1 f_p``: the discretization offset (:func:`discretization_offset`) plus the
@@ -372,6 +444,12 @@ def calibrated_normal_variance(A, A_data, V, F, residuals, sigma, *, faces=None,
         See :func:`estimator_variance`.
     discretization : bool
         Include the discretization offset.
+    prior_pull : {'shrunk', 'plugin', 'off'}
+        How the prior pull ``A^-1 f_p`` enters the bias (with ``prior_force``): shrunk toward 0
+        by its own noise variance (:func:`_shrink`; the default), as the raw plug-in, or not at
+        all.
+    data_rows : (H, Rinv), optional
+        Rows of ``A_data`` (see :func:`estimator_variance`).
 
     Returns
     -------
@@ -384,14 +462,38 @@ def calibrated_normal_variance(A, A_data, V, F, residuals, sigma, *, faces=None,
     n = V.shape[0]
     if A.shape != (n, n):
         raise InputError(f"A: expected shape ({n}, {n}), got {A.shape}")
-    var_noise, frac, gamma, post = estimator_variance(A, A_data, n_samples=n_samples, rings=rings, rng=rng)
+    if prior_pull not in PRIOR_PULL:
+        raise InputError(f"prior_pull: expected one of {PRIOR_PULL}, got {prior_pull!r}")
+    fac = LDLFactor(A)
+    var_noise, frac, gamma, post, X = estimator_variance(A, A_data, n_samples=n_samples, rings=rings, rng=rng,
+                                                         factor=fac, data_rows=data_rows, _samples=True)
     r = np.asarray(residuals, dtype=np.float64).ravel()
     gam = min(gamma, 0.5 * r.size)
     s = noise_scale(r, sigma, gam)
     s_loc = s if faces is None else local_noise_scale(r, sigma, faces, F, n, A, gamma=gam, rings=rings)
-    return _assemble(s_loc * s_loc * var_noise, V, F, discretization,
-                     None if prior_force is None else LDLFactor(A).solve(_as_force(prior_force, n)),
+    pull = None
+    if prior_force is not None and prior_pull != "off":
+        pull = fac.solve(_as_force(prior_force, n))
+        if prior_pull == "shrunk":
+            # the plug-in's own noise -A^-1 A_p x for the estimator-noise samples x (A_p = A - A_d)
+            Ap = (A - A_data).tocsr()
+            noise_var = s_loc * s_loc * np.mean(fac.solve(Ap @ X) ** 2, axis=1)
+            pull = _shrink(pull, noise_var)
+    return _assemble(s_loc * s_loc * var_noise, V, F, discretization, pull,
                      post, s, gamma, frac, None if faces is None else _unobserved(faces, F, n), s)
+
+
+def _shrink(estimate, noise_var):
+    """Positive-part James-Stein shrinkage of each entry toward 0: ``x max(0, 1 - c var / x^2)``.
+
+    ``c = PULL_SHRINK``.
+
+    Keeps a plug-in estimate where it stands well above its own noise and drops it where it is
+    mostly noise (then its square would only add the noise's variance, anti-correlated with the
+    error it is meant to describe).
+    """
+    x2 = estimate * estimate
+    return estimate * np.clip(1.0 - PULL_SHRINK * np.divide(noise_var, x2, out=np.ones_like(x2), where=x2 > 0), 0.0, 1.0)
 
 
 def _as_force(f, n):
@@ -414,18 +516,21 @@ def _assemble(noise, V, F, discretization, pull, post, s, gamma, frac, unobserve
         # No data: the estimate is the prior's extrapolation, whose error is what the prior part
         # of the posterior describes -- keep the whole Bayesian posterior there.
         noise = np.where(unobserved, s_post * s_post * post, noise)
-    b = discretization_offset(V, F) if discretization else np.zeros(n)
+    b = discretization_offset(V, F, rings=DISCRETIZATION_RINGS) if discretization else np.zeros(n)
     pull = np.zeros(n) if pull is None else pull
     bias = b + pull
     return CalibratedVariance(noise + bias * bias, noise, bias, b * b, pull, post, s, gamma, frac)
 
 
 def _normal_residuals(points, V, F):
-    """Signed distance of each point to the mesh and the triangle it is closest to."""
-    from .metrics import closest_points, signed_distances
+    """Distance of each point to the mesh and the triangle it is closest to.
 
-    P = as_points(points)
-    return signed_distances(P, V, F), closest_points(P, V, F).faces
+    Unsigned: the noise level uses only ``r^2``.
+    """
+    from .metrics import closest_points
+
+    cp = closest_points(as_points(points), V, F)
+    return cp.distances, cp.faces
 
 
 def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVariance:
@@ -434,7 +539,8 @@ def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVaria
     The data part is ``result.system`` minus the prior part rebuilt from the result
     (``lam K o N N^T`` with ``K`` the template's stiffness and ``lam = settings['prior_weight']``,
     exactly as :func:`surfkf.fit.fit_surface` assembles it), whose force at the fitted surface
-    gives the prior-pull term; residuals are the signed distances of ``points`` to the fitted mesh.
+    gives the (optional) prior-pull term; residuals are the distances of ``points`` to the fitted
+    mesh.
 
     Parameters
     ----------
@@ -456,11 +562,14 @@ def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVaria
     Ad.data[np.abs(Ad.data) < 1e-13 * np.abs(A.data).max()] = 0.0
     Ad.eliminate_zeros()
     r, faces = _normal_residuals(points, mesh.V, mesh.F)
+    meas = getattr(result, "measurement", None)
+    if meas is not None and "data_rows" not in options:
+        options["data_rows"] = (meas.H, meas.Rinv)  # the fit's own final data rows: no factorization of A_d
     return calibrated_normal_variance(A, Ad, mesh.V, mesh.F, r, sigma, faces=faces, prior_force=force, **options)
 
 
 def filter_estimator_variance(K_s, frame_information, *, lump: str = "rowsum", n_samples: int = 32,
-                              rings: int = 3, rng=0):
+                              rings: int = 3, rng=0, _samples: bool = False):
     """Variance of the filter's estimate caused by the data noise, by replaying its recursion.
 
     The information filter of :mod:`surfkf.kalman` in ``'diagonal'`` mode carries the previous
@@ -477,8 +586,11 @@ def filter_estimator_variance(K_s, frame_information, *, lump: str = "rowsum", n
     ----------
     K_s : (n, n) sparse PSD
         The filter's prior stiffness.
-    frame_information : sequence of (n, n) sparse PSD
-        ``W_k = H_k^T R_k^-1 H_k`` of every frame, in order.
+    frame_information : iterable of (n, n) sparse PSD, or of ``(H_k, Rinv_k)`` pairs
+        ``W_k = H_k^T R_k^-1 H_k`` of every frame, in order; given as the rows ``H_k`` (sparse
+        ``(m_k, n)``) and ``Rinv_k`` (``(m_k,)``), the noise ``y_k = H_k^T R_k^-1/2 z`` is drawn
+        from them directly (no factorization of ``W_k``).  Consumed one frame at a time (a
+        generator keeps memory independent of the sequence's length).
     lump : {'rowsum', 'diagonal'}
         The filter's lumping rule (:attr:`InformationKalmanFilter.data_information`).
     n_samples, rings, rng
@@ -504,74 +616,178 @@ def filter_estimator_variance(K_s, frame_information, *, lump: str = "rowsum", n
     rng = as_rng(rng)
     D = np.zeros(n)
     E = np.zeros((n, int(n_samples)))
-    Ws = [_as_sym_csr(W, "W") for W in frame_information]
-    if not Ws:
-        raise InputError("frame_information: no frames")
-    floor = 1e-12 * max(float(np.mean([W.diagonal().mean() for W in Ws])), 1e-300)
-    for W in Ws:
-        ridge = floor + 1e-10 * max(float(W.diagonal().mean()), 1e-300)
-        Fw = LDLFactor((W + sp.diags(np.full(n, ridge))).tocsr())
-        Y = np.asarray(Fw.L @ (np.sqrt(Fw.d)[:, None] * rng.standard_normal((n, E.shape[1]))))[Fw.perm]
+    floor = None
+    n_frames = 0
+    for k, item in enumerate(frame_information):  # one frame at a time: memory O(n), any length
+        W, rows = _frame_rows(item, n, k)
+        n_frames += 1
+        if floor is None:  # a negligible ridge where no frame has data yet
+            floor = 1e-12 * max(float(W.diagonal().mean()), 1e-300)
+        if rows is None:
+            ridge = floor + 1e-10 * max(float(W.diagonal().mean()), 1e-300)
+            Fw = LDLFactor((W + sp.diags(np.full(n, ridge))).tocsr())
+            Y = np.asarray(Fw.L @ (np.sqrt(Fw.d)[:, None] * rng.standard_normal((n, E.shape[1]))))[Fw.perm]
+        else:
+            H, rinv = rows
+            Y = np.asarray(H.T @ (np.sqrt(rinv)[:, None] * rng.standard_normal((H.shape[0], E.shape[1]))))
         M = (Ks + sp.diags(D + floor) + W).tocsr()
         E = LDLFactor(M).solve(Ks @ E + D[:, None] * E + Y)
         D = D + _lump(W, "diagonal" if lump == "diagonal" else "rowsum")
+    if not n_frames:
+        raise InputError("frame_information: no frames")
     S = (Ks + sp.diags(D + floor)).tocsr()
     post = posterior_variance(S, method="auto", rng=rng).variance
     mc = np.mean(E * E, axis=1)
     frac = np.clip(_ring_average(S, mc, rings) / np.maximum(_ring_average(S, post, rings), 1e-300), 0.0, 4.0)
     X = LDLFactor(S).solve(np.sqrt(D)[:, None] * rng.standard_normal((n, 8)))
     gamma = float(np.mean(np.sum(X * (D[:, None] * X), axis=0) / 1.0))
+    if _samples:
+        return frac * post, frac, gamma, post, E
     return frac * post, frac, gamma, post
+
+
+def _lumped_estimator_variance(kf, *, n_samples: int = 32, rings: int = 3, rng=0):
+    """``diag(S^-1 D S^-1)`` with ``S = K_s + D`` the filter's final information (``D`` its data part)."""
+    from .sampling import LDLFactor
+    from .variance import posterior_variance
+
+    rng = as_rng(rng)
+    S = kf.information_matrix().tocsr()
+    D = np.maximum((S - kf.K_s.tocsr()).diagonal(), 0.0)
+    fac = LDLFactor(S)
+    post = posterior_variance(S, method="auto", rng=rng).variance
+    Y = np.sqrt(D)[:, None] * rng.standard_normal((S.shape[0], int(n_samples)))
+    X = fac.solve(Y)
+    gamma = float(np.mean(np.einsum("ij,ij->j", X, Y)))
+    frac = np.clip(_ring_average(S, np.mean(X * X, axis=1), rings) / np.maximum(_ring_average(S, post, rings), 1e-300),
+                   0.0, 4.0)
+    return frac * post, frac, gamma, post, X, fac
+
+
+def _frame_rows(item, n: int, k: int):
+    """``(W, rows)`` of one frame: its information and, when given as ``(H, Rinv)``, its rows."""
+    from .sampling import _as_sym_csr
+
+    if isinstance(item, tuple) and len(item) == 2:
+        H = sp.csr_matrix(item[0], dtype=np.float64)
+        rinv = np.asarray(item[1], dtype=np.float64).ravel()
+        if H.shape[1] != n or rinv.shape != (H.shape[0],) or not (np.isfinite(rinv).all() and (rinv >= 0).all()):
+            raise InputError(f"frame_information[{k}]: expected (H (m, {n}), Rinv (m,) >= 0), got H {H.shape} "
+                             f"and Rinv {rinv.shape}")
+        W = (H.T.multiply(rinv[None, :])).tocsr() @ H
+        return W.tocsr(), (H, rinv)
+    W = _as_sym_csr(item, f"frame_information[{k}]")
+    if W.shape != (n, n):
+        raise InputError(f"frame_information[{k}]: expected shape ({n}, {n}), got {W.shape}")
+    return W, None
 
 
 def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
     """Calibrated mean squared error along the normal of a :class:`surfkf.fuse.Fuser`'s surface.
 
-    The frames are replayed at the final surface (point-to-plane rows along the template
-    normals, as the filter builds them) through :func:`filter_estimator_variance`; the noise
-    scale comes from the residuals of all frames' points; the variance of the offset ``u`` is
-    projected onto the current normal like :meth:`surfkf.fuse.Fuser.normal_variance`.
+    The noise part is the estimator variance under the filter's own final information
+    ``S = K_s + D`` (``noise_model='lumped'``, the default): ``diag(S^-1 D S^-1)``, ``D`` the
+    lumped data information it carries; or (``'replay'``) the frames are replayed at the final
+    surface (point-to-plane rows along the template normals, as the filter builds them) through
+    :func:`filter_estimator_variance`, one sparse factorization per frame.  Measured
+    (scripts/calibration.py objects, 15k vertices, 12 frames): 2-sigma coverage 0.942-0.956
+    lumped against 0.935-0.950 replayed, 4x faster.  The noise scale comes from the residuals of
+    all frames' points; the variance of the offset ``u`` is projected onto the current normal
+    like :meth:`surfkf.fuse.Fuser.normal_variance`.
+
+    The frames are read twice, one at a time (residuals, then the local noise level and, with
+    ``'replay'``, the replay), so memory stays ``O(vertices)`` plus 4 bytes per point.
 
     Parameters
     ----------
     fuser : Fuser
         After its frames (sticky memory; the dynamics' relaxation is not replayed).
-    frames : sequence of (points, sigma)
-        The fused frames in order: world-frame ``(m_k, 3)`` points and their nominal sigma.
+    frames : re-iterable of (points, sigma)
+        The fused frames in order: world-frame ``(m_k, 3)`` points and their nominal sigma
+        (a list, or any object whose ``__iter__`` starts over; not a one-shot iterator).
     **options
-        ``n_samples``, ``rings``, ``rng``, ``discretization`` (see
-        :func:`calibrated_normal_variance`).
+        ``n_samples``, ``rings``, ``rng``, ``discretization``, ``prior_pull`` (see
+        :func:`calibrated_normal_variance`), ``clip`` (residuals beyond ``clip`` noise levels
+        are outliers the robust filter gave no weight: left out of the noise level and the
+        replay; 5), ``noise_model`` (``'lumped'`` or ``'replay'``).
     """
     from .measurements import point_to_plane_terms
+    from .surface import Attachment
 
     if fuser.kf is None:
         raise InputError("fuser: no frame has been fused yet")
+    if fuser.settings.memory != "sticky":
+        raise InputError(f"fuser: the calibrated variance replays a sticky filter, got memory {fuser.settings.memory!r}")
+    if iter(frames) is frames:
+        raise InputError("frames: expected a re-iterable collection (it is read twice), got a one-shot iterator")
     disc_on = options.pop("discretization", True)
+    clip = float(options.pop("clip", 5.0))
+    pull_mode = options.pop("prior_pull", "shrunk")
+    if pull_mode not in PRIOR_PULL:
+        raise InputError(f"prior_pull: expected one of {PRIOR_PULL}, got {pull_mode!r}")
+    noise_model = options.pop("noise_model", "lumped")
+    if noise_model not in ("lumped", "replay"):
+        raise InputError(f"noise_model: expected 'lumped' or 'replay', got {noise_model!r}")
+    replay = noise_model == "replay"
+    rings = int(options.get("rings", 3))
     mesh = fuser.mesh()
-    Ws, res, sig, fcs = [], [], [], []
-    for k, (P, s) in enumerate(frames):
-        P = as_points(P, f"frames[{k}] points")
-        if P.shape[0] == 0:
-            continue
-        s = as_sigma(s, P.shape[0])
-        meas = point_to_plane_terms(mesh, P, s, None, fuser.N)
-        Ws.append(meas.normal_equations()[0])
-        rk, fk = _normal_residuals(P, mesh.V, mesh.F)
-        res.append(rk)
-        fcs.append(fk)
-        sig.append(s)
-    var_noise, frac, gamma, post = filter_estimator_variance(
-        fuser.kf.K_s, Ws, lump=getattr(fuser.kf, "data_information", "rowsum"), **options)
-    r, s_all = np.concatenate(res), np.concatenate(sig)
-    gam = min(gamma, 0.5 * r.size)
-    scale = noise_scale(r, s_all, gam)
-    s_loc = local_noise_scale(r, s_all, np.concatenate(fcs), mesh.F, mesh.n_vertices, fuser.kf.K_s,
-                              gamma=gam, rings=options.get("rings", 3))
-    cos2 = np.einsum("ij,ij->i", mesh.vertex_normals, fuser.N) ** 2
-    # prior pull: the sticky prior's force -K_s u at the estimate, through the final information
-    from .sampling import LDLFactor
+    n = mesh.n_vertices
 
-    S = fuser.kf.information_matrix().tocsr()
-    pull = LDLFactor(S).solve(-(fuser.kf.K_s @ fuser.offsets)) * np.sqrt(cos2)
+    def points_of(k, P, s):
+        P = as_points(P, f"frames[{k}] points")
+        return P, as_sigma(s, P.shape[0])
+
+    # Pass 1: the residuals' noise level (outlier threshold of the replay).
+    zs = []
+    for k, (P, s) in enumerate(frames):
+        P, s = points_of(k, P, s)
+        if P.shape[0]:
+            zs.append((_normal_residuals(P, mesh.V, mesh.F)[0] / s).astype(np.float32))
+    if not zs:
+        raise InputError("frames: no points in any frame")
+    z = np.concatenate(zs).astype(np.float64)
+    del zs
+    s0 = noise_scale(z, 1.0, 0.0, clip=clip)
+    # Pass 2: the replay's rows, the per-vertex sums of the local noise level, the observed vertices.
+    num, cnt, hit = np.zeros(n), np.zeros(n), np.zeros(n, bool)
+
+    def rows():
+        for k, (P, s) in enumerate(frames):
+            P, s = points_of(k, P, s)
+            if P.shape[0] == 0:
+                continue
+            att = mesh.closest_points(P)
+            hit[mesh.F[att.face].ravel()] = True
+            z2 = (np.linalg.norm(P - att.points, axis=1) / s) ** 2
+            ok = z2 <= (clip * s0) ** 2
+            corners = mesh.F[att.face[ok]].ravel()
+            num[:] += np.bincount(corners, weights=np.repeat(z2[ok], 3), minlength=n)
+            cnt[:] += np.bincount(corners, minlength=n)
+            if ok.any() and replay:
+                sub = Attachment(att.face[ok], att.bary[ok], att.points[ok], att.normals[ok])
+                meas = point_to_plane_terms(mesh, P[ok], s[ok], sub, fuser.N)
+                yield meas.H, meas.Rinv
+
+    fac = None
+    if replay:
+        var_noise, frac, gamma, post, E = filter_estimator_variance(
+            fuser.kf.K_s, rows(), lump=getattr(fuser.kf, "data_information", "rowsum"), _samples=True, **options)
+    else:
+        for _ in rows():  # the local noise sums and the observed vertices only
+            pass
+        var_noise, frac, gamma, post, E, fac = _lumped_estimator_variance(fuser.kf, **options)
+    gam = min(gamma, 0.5 * z.size)
+    scale = noise_scale(z, 1.0, gam, clip=clip)
+    s_loc = _local_scale(num, cnt, scale, z.size, gam, fuser.kf.K_s, rings)
+    cos2 = np.einsum("ij,ij->i", mesh.vertex_normals, fuser.N) ** 2
+    pull = None
+    if pull_mode != "off":  # the sticky prior's force -K_s u at the estimate, through the final information
+        from .sampling import LDLFactor
+
+        fac = fac or LDLFactor(fuser.kf.information_matrix().tocsr())
+        pull = fac.solve(-(fuser.kf.K_s @ fuser.offsets))
+        if pull_mode == "shrunk":  # its own noise: the same map applied to the replayed error samples
+            pull = _shrink(pull, s_loc * s_loc * np.mean(fac.solve(fuser.kf.K_s @ E) ** 2, axis=1))
+        pull = pull * np.sqrt(cos2)
     return _assemble(s_loc * s_loc * var_noise * cos2, mesh.V, mesh.F, disc_on, pull, post * cos2, scale, gamma, frac,
-                     _unobserved(np.concatenate(fcs), mesh.F, mesh.n_vertices), scale)
+                     ~hit, scale)

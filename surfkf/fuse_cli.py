@@ -2,8 +2,9 @@
 
 Outputs of ``fuse`` (all written atomically: temp file in the same folder, then rename):
 
-* ``OUTDIR/surface.ply``: binary PLY, vertex ``x y z variance`` (posterior variance of the position
-  along the vertex normal, squared metres), faces ``vertex_indices``;
+* ``OUTDIR/surface.ply``: binary PLY, vertex ``x y z variance`` (calibrated mean squared error of
+  the position along the vertex normal, :mod:`surfkf.calibration`, squared metres; the posterior
+  variance with ``--posterior-variance`` or non-sticky memory), faces ``vertex_indices``;
 * ``OUTDIR/frames/NNNNNN.ply`` after every frame with ``--save-frames`` (NNNNNN: 0-based position);
 * ``OUTDIR/report.json``: settings and per-frame statistics;
 * ``OUTDIR/checkpoint.npz``: the filter state every few frames/seconds, for ``--resume``.
@@ -76,6 +77,12 @@ def add_fuse_parser(sub, add_model_options) -> None:
                    help="write a checkpoint every FRAMES frames (and at least every 30 s) [default: 5]")
     p.add_argument("--variance", choices=("auto", "exact", "probe", "off"), default="auto",
                    help="posterior variance method for the outputs [default: auto]")
+    p.add_argument("--posterior-variance", action="store_true",
+                   help="write surface.ply's 'variance' as the posterior diag(S^-1) along the normal instead of the "
+                        "calibrated per-vertex mean squared error (noise level from the residuals, the filter's "
+                        "recursion replayed over all frames at the end, discretization offset; docs/uncertainty.md). "
+                        "The calibrated variance is the default with --memory sticky; rest/blend memory and "
+                        "--save-frames outputs always carry the posterior")
     p.set_defaults(func=run_fuse)
 
 
@@ -140,6 +147,28 @@ def _write_surface(path: Path, fuser, variance_method: str) -> None:
     write_mesh_ply(path, fuser.vertices(), fuser.template.F, props)
 
 
+class _WorldFrames:
+    """The sequence's frames as world-frame ``(points, sigma)``, read from disk on every pass."""
+
+    def __init__(self, seq, sigma, default_sigma):
+        self.seq, self.sigma, self.default_sigma = seq, sigma, default_sigma
+
+    def __iter__(self):
+        for fr in self.seq:
+            P, _ = frame_points(fr)
+            P = P[np.isfinite(P).all(axis=1)]
+            s = self.sigma if self.sigma is not None else (fr.sigma if fr.sigma is not None else self.default_sigma)
+            if P.shape[0]:
+                yield P, s
+
+
+def _calibrated_variance(fuser, seq, args, default_sigma):
+    """:func:`surfkf.calibration.calibrated_fuser_variance` over every frame (re-read twice, one at a time)."""
+    from .calibration import calibrated_fuser_variance
+
+    return calibrated_fuser_variance(fuser, _WorldFrames(seq, args.sigma, default_sigma))
+
+
 def run_fuse(args) -> int:
     """``surfkf fuse``: returns the exit code (130 after an interrupt, with a checkpoint written)."""
     from .cli import _interrupts_raise
@@ -155,6 +184,9 @@ def _run_fuse(args) -> int:
     from .surface import TriMesh
 
     settings = _settings_from_args(args)
+    # The calibration replays a filter that keeps all data: sticky memory only.
+    calibrated = not getattr(args, "posterior_variance", False) and args.variance != "off" \
+        and settings.memory == "sticky"
     if args.checkpoint_every < 1:
         raise InputError(f"--checkpoint-every: expected >= 1, got {args.checkpoint_every}")
     seq = load_sequence(args.inputs, default_sigma=args.sigma)
@@ -243,13 +275,28 @@ def _run_fuse(args) -> int:
               "--resume", file=sys.stderr)
         return 130
     bar.close()
-    _write_surface(outdir / "surface.ply", fuser, args.variance)
+    calibration = None
+    if calibrated:
+        try:
+            cal = _calibrated_variance(fuser, seq, args, default_sigma)
+        except InputError as e:  # e.g. a system the sparse factorization cannot take
+            print(f"surfkf: warning: calibrated variance failed ({e}); writing the posterior variance", file=sys.stderr)
+            calibrated = False
+        else:
+            calibration = dict(noise_scale=float(cal.noise_scale), data_parameters=float(cal.gamma))
+            from .io import write_mesh_ply
+
+            write_mesh_ply(outdir / "surface.ply", fuser.vertices(), fuser.template.F, {"variance": cal.variance})
+    if not calibrated:
+        _write_surface(outdir / "surface.ply", fuser, args.variance)
     checkpoint()
     write_json(outdir / "report.json", dict(
         command="fuse", inputs=[str(x) for x in args.inputs], n_frames=len(seq),
         n_vertices=fuser.template.n_vertices, template=str(args.template), template_kind=template_kind_used,
         settings=settings.to_dict(),
         prior_weight=fuser.lam, smoothing=fuser.smoothing, n_dropped_nonfinite=dropped_total,
+        variance="off" if args.variance == "off" else ("calibrated" if calibrated else "posterior"),
+        calibration=calibration,
         seconds=time.perf_counter() - t_start, template_seconds=template_seconds, frames=rows,
     ))
     _log(args, f"surfkf fuse: {len(seq)} frames -> {outdir / 'surface.ply'} ({fuser.template.n_vertices} vertices)")

@@ -17,6 +17,7 @@ from surfkf.calibration import (
 )
 from surfkf.errors import InputError
 from surfkf.shapes import blob, icosphere
+from surfkf.surface import TriMesh
 
 from uncertainty_grids import point_data, thin_plate
 
@@ -115,13 +116,74 @@ def test_filter_recursion_matches_its_dense_covariance():
     np.testing.assert_allclose(post, np.diag(np.linalg.inv(Kd + np.diag(D))), rtol=1e-6)
 
 
+def test_filter_recursion_from_measurement_rows_matches_the_information_form():
+    """Frames given as rows (H_k, Rinv_k): the noise is drawn from them; same dense covariance."""
+    from surfkf.kalman import _lump
+
+    rng = np.random.default_rng(8)
+    K0, _ = thin_plate(12, 12)
+    K = (2.0 * K0).tocsr()
+    n = K.shape[0]
+    frames = []
+    for _ in range(3):
+        H = point_data(n, np.sort(rng.choice(n, n // 2, replace=False)))
+        frames.append((H, np.full(H.shape[0], 1 / 0.3**2)))
+    Kd, C, D = K.toarray(), np.zeros((n, n)), np.zeros(n)
+    for H, rinv in frames:
+        W = (H.T @ sp.diags(rinv) @ H).toarray()
+        M = np.linalg.inv(Kd + np.diag(D) + W)
+        T = Kd + np.diag(D)
+        C = M @ (T @ C @ T + W) @ M
+        D = D + _lump(sp.csr_matrix(W), "rowsum")
+    var, *_ = filter_estimator_variance(K, iter(frames), n_samples=2000, rings=0, rng=6)  # a generator is fine
+    assert np.mean(np.abs(var / np.diag(C) - 1)) < 0.05
+    with pytest.raises(InputError, match="expected"):
+        filter_estimator_variance(K, [(frames[0][0], frames[0][1][:-1])])
+    with pytest.raises(InputError, match="no frames"):
+        filter_estimator_variance(K, [])
+
+
+def test_calibrated_fuser_variance_refuses_what_it_cannot_replay():
+    from surfkf.fuse import Fuser, FuseSettings
+
+    V, F = icosphere(2, 0.1)
+    P = V[::3] * 1.01
+    rest = Fuser(TriMesh(V, F), FuseSettings(memory="rest"))
+    rest.step(P, 1e-3, 0.0)
+    with pytest.raises(InputError, match="sticky"):
+        calibrated_fuser_variance(rest, [(P, 1e-3)])
+    sticky = Fuser(TriMesh(V, F))
+    with pytest.raises(InputError, match="no frame"):
+        calibrated_fuser_variance(sticky, [(P, 1e-3)])
+    sticky.step(P, 1e-3, 0.0)
+    with pytest.raises(InputError, match="re-iterable"):
+        calibrated_fuser_variance(sticky, ((P, 1e-3) for _ in range(1)))
+    with pytest.raises(InputError, match="prior_pull"):
+        calibrated_fuser_variance(sticky, [(P, 1e-3)], prior_pull="maybe")
+
+
+def test_discretization_offset_rings_average_a_rough_curvature():
+    """On a jittered sphere the per-vertex offset is noisy; ring averaging brings it back to h^2 H / 8."""
+    V, F = icosphere(4, 0.1)
+    exact = discretization_offset(V, F)
+    rng = np.random.default_rng(0)
+    Vj = V * (1 + 2e-4 * rng.standard_normal((V.shape[0], 1)))  # 20 um radial jitter at 4 mm edges
+    rough, smooth = discretization_offset(Vj, F), discretization_offset(Vj, F, rings=5)
+    exact_smooth = discretization_offset(V, F, rings=5)
+    assert np.std(smooth - exact_smooth) < 0.3 * np.std(rough - exact)
+    # the averaging keeps the offset's level (area-weighted mean) and its range
+    assert np.mean(exact_smooth) == pytest.approx(np.mean(exact), rel=0.01)
+    assert exact.min() <= exact_smooth.min() and exact_smooth.max() <= exact.max()
+
+
 # ----------------------------------------------------------------------------- coverage on scans
 
-# Measured lower ends (issue #5 asks for 0.93): the calibrated fit covers 0.91-0.94 and the
-# fusion 0.89-0.92 at two sigma (scripts/calibration.py; docs/uncertainty.md, "Calibration"),
-# against 0.78-0.85 (coarse meshes) and 0.996-1.000 (default meshes) uncalibrated.
+# Issue #5 asks for 0.93-0.97 at two sigma.  Measured on these small scans (80 x 60 px, 2562
+# vertices): see the asserts; scripts/calibration.py gives 0.92-0.96 (fit) and 0.92-0.97 (fusion)
+# over objects, noise levels and resolutions (docs/uncertainty.md, "Calibration"), against
+# 0.66-0.74 (coarse meshes) and 0.999-1.000 (default meshes) uncalibrated.
 LO_FIT = 0.90
-LO_FUSE = 0.88
+LO_FUSE = 0.92
 
 
 def _scans(sigma, seed, n_views=12, width=80, amplitude=0.25, shape_seed=0, azimuths=None):
@@ -137,6 +199,26 @@ def _scans(sigma, seed, n_views=12, width=80, amplitude=0.25, shape_seed=0, azim
     return V, F, [s.points_world for s in scans], [Camera(K, T) for T in poses]
 
 
+def _cli_template(P, cams, sigma, kind, resolution=2562):
+    """The template ``surfkf fit`` / ``surfkf fuse`` would build: normals toward each camera."""
+    from surfkf.fit import isolated_points
+    from surfkf.fuse import FuseSettings
+    from surfkf.fuse_template import fuse_template
+    from surfkf.normals import oriented_normals
+    from surfkf.templates import implicit_or_sphere
+
+    origins = np.array([c.center for c in cams])
+    N = np.vstack([oriented_normals(p, origins[k] - p) for k, p in enumerate(P)])
+    Q = np.vstack(P)
+    if kind == "fuse":
+        used, T, _ = fuse_template(Q, N, FuseSettings(), origins=origins, sigma=sigma, resolution=resolution)
+    else:
+        keep = ~isolated_points(Q)
+        used, T, _ = implicit_or_sphere("auto", Q[keep], N[keep], resolution=resolution)
+    assert used == "implicit"
+    return T
+
+
 def _coverage(V_est, F_est, V, F, variance):
     from surfkf.metrics import signed_distances
     from surfkf.uncertainty import coverage
@@ -150,30 +232,36 @@ def test_static_fit_two_sigma_coverage(measurement, seed):
     from surfkf.fit import fit_surface
 
     sigma = 1e-3
-    V, F, P, _ = _scans(sigma, seed, shape_seed=3, amplitude=0.3)
+    V, F, P, cams = _scans(sigma, seed, shape_seed=3, amplitude=0.3)
     pts = np.vstack(P)
-    res = fit_surface(pts, sigma, measurement=measurement)
+    res = fit_surface(pts, sigma, _cli_template(P, cams, sigma, "fit"), measurement=measurement)
     cal = calibrated_fit_variance(res, pts, sigma)
     c2, c1 = _coverage(res.V, res.F, V, F, cal.variance)
     assert LO_FIT <= c2 <= 0.975, c2
-    assert 0.52 <= c1 <= 0.78, c1  # measured 0.56-0.59 here (ideal 0.683)
+    assert 0.52 <= c1 <= 0.78, c1  # (ideal 0.683)
     assert 0.6 < cal.noise_scale < 0.8  # along-ray noise: the normal component is ~0.7 of it
-    # the parts add up, and the discretization term is the dominant systematic one here
+    # the parts add up
     np.testing.assert_allclose(cal.variance, cal.noise + cal.bias**2)
-    assert np.median(cal.discretization) > np.median(cal.prior_pull**2)
+    np.testing.assert_allclose(cal.bias, np.sqrt(cal.discretization) * np.sign(cal.bias - cal.prior_pull)
+                               + cal.prior_pull, atol=1e-15)
+    # the shrunk pull is the plug-in where that stands out of its noise, smaller elsewhere
+    raw = calibrated_fit_variance(res, pts, sigma, prior_pull="plugin")
+    assert np.all(np.abs(cal.prior_pull) <= np.abs(raw.prior_pull) + 1e-18)
+    assert 0 < np.mean(cal.prior_pull == 0) < 1
 
 
-def test_fusion_two_sigma_coverage():
+@pytest.mark.parametrize("noise_model", ["lumped", "replay"])
+def test_fusion_two_sigma_coverage(noise_model):
     from surfkf.fit import fit_surface
     from surfkf.fuse import Fuser
 
     sigma = 1e-3
-    V, F, P, _ = _scans(sigma, 13)
-    tmpl = fit_surface(np.vstack(P[:3]), sigma, "sphere", resolution=2562).mesh
+    V, F, P, cams = _scans(sigma, 13)
+    tmpl = _cli_template(P, cams, sigma, "fuse")
     fuser = Fuser(tmpl)
     for k, p in enumerate(P):
         fuser.step(p, sigma, float(k))
-    cal = calibrated_fuser_variance(fuser, [(p, sigma) for p in P])
+    cal = calibrated_fuser_variance(fuser, [(p, sigma) for p in P], noise_model=noise_model)
     c2, c1 = _coverage(fuser.vertices(), tmpl.F, V, F, cal.variance)
     assert LO_FUSE <= c2 <= 0.975, c2
     assert 0.52 <= c1 <= 0.78, c1

@@ -73,6 +73,12 @@ def test_fuse_example_outputs(tmp_path):
     assert is_closed(md.F)
     rep = json.loads((out / "report.json").read_text())
     assert rep["template_kind"] == "implicit"
+    # sticky memory (the default): surface.ply carries the calibrated MSE, the frames the posterior
+    assert rep["variance"] == "calibrated" and 0.2 < rep["calibration"]["noise_scale"] < 2.0
+    last = read_mesh_data(frames_dir := out / "frames" / "000009.ply").vertex_properties["variance"]
+    cal = md.vertex_properties["variance"]
+    assert frames_dir.exists() and np.all(np.isfinite(cal)) and np.all(cal > 0)
+    assert not np.allclose(cal, last)
     frames = sorted((out / "frames").iterdir())
     assert [f.name for f in frames] == [f"{i:06d}.ply" for i in range(10)]
     V0, F0 = read_mesh(frames[-1])
@@ -200,6 +206,15 @@ def _bump_manifests(tmp_path: Path, n_empty: int = 50):
     occluded = man.with_name("occluded.json")
     occluded.write_text(json.dumps(empty))
     return man, occluded
+
+
+def test_fuse_without_sticky_memory_writes_the_posterior_variance(tmp_path):
+    """The calibration replays a filter that keeps all data; rest memory reports the posterior."""
+    out = tmp_path / "rest"
+    run("fuse", EXAMPLE, "-o", out, "--resolution", 162, "--memory", "rest", "--quiet", check=0)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["variance"] == "posterior" and rep["calibration"] is None
+    assert np.all(read_mesh_data(out / "surface.ply").vertex_properties["variance"] > 0)
 
 
 def test_rest_relaxes_and_sticky_keeps_shape_with_defaults(tmp_path):
@@ -343,12 +358,15 @@ def test_an_ignored_sigint_stays_ignored():
 
 
 def test_fit_calibrated_variance_tracks_the_true_error(tmp_path):
-    """--calibrated-variance: the per-vertex MSE of surfkf.calibration, reported with its noise scale."""
+    """The default variance: the per-vertex MSE of surfkf.calibration, reported with its noise scale."""
     cloud = _sphere_cloud(tmp_path / "cloud.npy", m=8000)  # radius 0.1 m, radial noise 0.5 mm
     common = ["--template", "sphere", "--resolution", 642, "--sigma", 1e-3, "--quiet"]  # stated sigma: 2x too large
-    run("fit", cloud, "-o", tmp_path / "post.ply", *common, check=0)
-    run("fit", cloud, "-o", tmp_path / "cal.ply", *common, "--calibrated-variance", "--report", tmp_path / "r.json",
+    run("fit", cloud, "-o", tmp_path / "post.ply", *common, "--posterior-variance", "--report", tmp_path / "p.json",
         check=0)
+    run("fit", cloud, "-o", tmp_path / "cal.ply", *common, "--report", tmp_path / "r.json", check=0)
+    assert json.loads((tmp_path / "p.json").read_text())["variance"] == "posterior"
+    p = run("fit", cloud, "-o", tmp_path / "x.ply", *common, "--posterior-variance", "--calibrated-variance")
+    assert_clean_failure(p, "exclude each other")
     post = read_mesh_data(tmp_path / "post.ply").vertex_properties["variance"]
     cal = read_mesh_data(tmp_path / "cal.ply")
     var = cal.vertex_properties["variance"]
