@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Soak test: memory of `surfkf fuse` over a long sequence (not a unit test).
 
-    python scripts/soak.py [--frames 1000] [--resolution 2562] [--out DIR]
+    python scripts/soak.py [--frames 1000] [--resolution 2562] [--out DIR] [--variance]
 
 Builds a manifest that cycles through the bundled example frames (times 1 s apart), runs the
 real `surfkf fuse` command on it in a child process, and samples the child's resident memory
@@ -40,6 +40,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--resolution", type=int, default=2562)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--variance", action="store_true",
+                    help="write the default (calibrated) variance at the end instead of --variance off: its pass "
+                         "over all frames is part of the run")
     args = ap.parse_args(argv)
     src = json.loads((ROOT / "meshes/example/manifest.json").read_text())
     base = ROOT / "meshes/example"
@@ -54,7 +57,7 @@ def main(argv=None) -> int:
     man = work / "long.json"
     man.write_text(json.dumps(dict(src, frames=frames)))
     cmd = [sys.executable, "-m", "surfkf", "fuse", str(man), "-o", str(work / "run"), "--resolution",
-           str(args.resolution), "--quiet", "--checkpoint-every", "10", "--variance", "off"]
+           str(args.resolution), "--quiet", "--checkpoint-every", "10"] + ([] if args.variance else ["--variance", "off"])
     t0 = time.time()
     proc = subprocess.Popen(cmd, cwd=ROOT)
     samples = []  # (seconds, frames done, rss MiB)

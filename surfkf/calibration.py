@@ -493,7 +493,9 @@ def _shrink(estimate, noise_var):
     error it is meant to describe).
     """
     x2 = estimate * estimate
-    return estimate * np.clip(1.0 - PULL_SHRINK * np.divide(noise_var, x2, out=np.ones_like(x2), where=x2 > 0), 0.0, 1.0)
+    cv = PULL_SHRINK * np.asarray(noise_var, dtype=np.float64)
+    # (x^2 - c v) / x^2 only where positive: never divides by a tiny x^2
+    return estimate * np.divide(x2 - cv, x2, out=np.zeros_like(x2), where=x2 > cv)
 
 
 def _as_force(f, n):
@@ -646,14 +648,17 @@ def filter_estimator_variance(K_s, frame_information, *, lump: str = "rowsum", n
     return frac * post, frac, gamma, post
 
 
-def _lumped_estimator_variance(kf, *, n_samples: int = 32, rings: int = 3, rng=0):
-    """``diag(S^-1 D S^-1)`` with ``S = K_s + D`` the filter's final information (``D`` its data part)."""
+def _lumped_estimator_variance(kf, noise=None, *, n_samples: int = 32, rings: int = 3, rng=0):
+    """``diag(S^-1 C S^-1)`` with ``S = K_s + D`` the filter's final information and ``C`` the
+    lumped covariance of its data noise (``noise``; default ``D``, one return per row)."""
     from .sampling import LDLFactor
     from .variance import posterior_variance
 
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 2:
+        raise InputError(f"n_samples: expected an integer >= 2, got {n_samples!r}")
     rng = as_rng(rng)
     S = kf.information_matrix().tocsr()
-    D = np.maximum((S - kf.K_s.tocsr()).diagonal(), 0.0)
+    D = np.maximum((S - kf.K_s.tocsr()).diagonal(), 0.0) if noise is None else np.maximum(noise, 0.0)
     fac = LDLFactor(S)
     post = posterior_variance(S, method="auto", rng=rng).variance
     Y = np.sqrt(D)[:, None] * rng.standard_normal((S.shape[0], int(n_samples)))
@@ -686,8 +691,8 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
     """Calibrated mean squared error along the normal of a :class:`surfkf.fuse.Fuser`'s surface.
 
     The noise part is the estimator variance under the filter's own final information
-    ``S = K_s + D`` (``noise_model='lumped'``, the default): ``diag(S^-1 D S^-1)``, ``D`` the
-    lumped data information it carries; or (``'replay'``) the frames are replayed at the final
+    ``S = K_s + D`` (``noise_model='lumped'``, the default): ``diag(S^-1 C S^-1)``, ``D`` the
+    lumped data information it carries and ``C`` the lumped covariance of its data noise; or (``'replay'``) the frames are replayed at the final
     surface (point-to-plane rows along the template normals, as the filter builds them) through
     :func:`filter_estimator_variance`, one sparse factorization per frame.  Measured
     (scripts/calibration.py objects, 15k vertices, 12 frames): 2-sigma coverage 0.942-0.956
@@ -696,7 +701,12 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
     like :meth:`surfkf.fuse.Fuser.normal_variance`.
 
     The frames are read twice, one at a time (residuals, then the local noise level and, with
-    ``'replay'``, the replay), so memory stays ``O(vertices)`` plus 4 bytes per point.
+    ``'replay'``, the replay), so memory stays ``O(vertices)`` plus 4 bytes per point (12 while
+    the noise level is estimated).  Where the filter's rows stood for several returns
+    (subsampled frames, depth samples weighted by their pixels) the lumped model uses the
+    filter's :attr:`~surfkf.fuse.Fuser.noise_information`; the replay attaches every point at
+    unit weight (closest points, point-to-plane), so it models point frames below the filter's
+    subsampling cap.
 
     Parameters
     ----------
@@ -710,6 +720,10 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
         :func:`calibrated_normal_variance`), ``clip`` (residuals beyond ``clip`` noise levels
         are outliers the robust filter gave no weight: left out of the noise level and the
         replay; 5), ``noise_model`` (``'lumped'`` or ``'replay'``).
+
+    Returns
+    -------
+    CalibratedVariance
     """
     from .measurements import point_to_plane_terms
     from .surface import Attachment
@@ -757,9 +771,9 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
             if P.shape[0] == 0:
                 continue
             att = mesh.closest_points(P)
-            hit[mesh.F[att.face].ravel()] = True
             z2 = (np.linalg.norm(P - att.points, axis=1) / s) ** 2
             ok = z2 <= (clip * s0) ** 2
+            hit[mesh.F[att.face[ok]].ravel()] = True
             corners = mesh.F[att.face[ok]].ravel()
             num[:] += np.bincount(corners, weights=np.repeat(z2[ok], 3), minlength=n)
             cnt[:] += np.bincount(corners, minlength=n)
@@ -775,7 +789,8 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
     else:
         for _ in rows():  # the local noise sums and the observed vertices only
             pass
-        var_noise, frac, gamma, post, E, fac = _lumped_estimator_variance(fuser.kf, **options)
+        var_noise, frac, gamma, post, E, fac = _lumped_estimator_variance(
+            fuser.kf, getattr(fuser, "noise_information", None), **options)
     gam = min(gamma, 0.5 * z.size)
     scale = noise_scale(z, 1.0, gam, clip=clip)
     s_loc = _local_scale(num, cnt, scale, z.size, gam, fuser.kf.K_s, rings)

@@ -120,13 +120,14 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--report", metavar="REPORT.json", default=None, help="also write fit statistics as JSON")
     pf.add_argument("--max-iterations", type=int, default=60)
     pf.add_argument("--no-variance", action="store_true", help="skip the per-vertex variance")
-    pf.add_argument("--posterior-variance", action="store_true",
+    kind = pf.add_mutually_exclusive_group()
+    kind.add_argument("--posterior-variance", action="store_true",
                     help="write the Bayesian posterior diag(A^-1) along the normal as 'variance' instead of the "
                          "default calibrated per-vertex mean squared error (noise part at the noise scale estimated "
                          "from the residuals, plus the discretization offset and the prior's pull; "
                          "surfkf.calibration, docs/uncertainty.md)")
     # The calibrated variance became the default; the old opt-in flag is still accepted.
-    pf.add_argument("--calibrated-variance", action="store_true", help=argparse.SUPPRESS)
+    kind.add_argument("--calibrated-variance", action="store_true", help=argparse.SUPPRESS)
     _add_model_options(pf)
     pf.set_defaults(func=_cmd_fit)
 
@@ -246,16 +247,16 @@ def _cmd_fit(args) -> int:
         callback=None if args.quiet else (lambda i, m, st: _log(
             args, f"  iteration {i}: residual RMS {st['residual_rms'] * 1e3:.3f} mm, step {st['step_rms'] * 1e3:.3f} mm")),
     )
-    if args.posterior_variance and args.calibrated_variance:
-        raise InputError("--posterior-variance and --calibrated-variance exclude each other")
     props = {}
     calibration = None
     if not (args.posterior_variance or args.no_variance):
         from .calibration import calibrated_fit_variance
 
+        from .fuse_cli import CALIBRATION_ERRORS
+
         try:
             cal = calibrated_fit_variance(res, P, s)
-        except InputError as e:  # e.g. a system the sparse factorization cannot take
+        except CALIBRATION_ERRORS as e:  # e.g. a system the sparse factorization cannot take
             print(f"surfkf: warning: calibrated variance failed ({e}); writing the posterior variance", file=sys.stderr)
         else:
             props["variance"] = cal.variance

@@ -58,6 +58,9 @@ STATIC_PROCESS_NOISE = 1e-5
 #: robust sensor rejects the moved surface's points as outliers; 3 sigma tracks it (0.17 mm)
 #: and costs at most 6 % on the slowest bump.
 DEFORMING_PROCESS_SIGMAS = 3.0
+#: Mean noise variance of a bilinear depth lookup relative to one pixel's, ``E[sum_k b_k^2] =
+#: (2/3)^2`` for a uniform sub-pixel position.
+BILINEAR_NOISE = 4.0 / 9.0
 #: The iterated EKF re-linearizes a frame while its last update moved the surface by more than
 #: this fraction of the mean edge length (RMS over vertices).
 RELINEARIZE_FRACTION = 0.02
@@ -67,6 +70,18 @@ ROBUST_SAMPLE = 8192
 GATE_SIGMAS = 20.0
 #: ... this many mean edge lengths.
 GATE_EDGES = 4.0
+
+
+def _lumped_rows(H, rinv, rule: str) -> np.ndarray:
+    """The filter's lumping rule (:func:`surfkf.kalman._lump`) of ``H^T diag(rinv) H`` without forming it.
+
+    Row sums of ``|H|^T diag(rinv) |H|`` (equal to those of ``|W|`` when each row's entries share
+    a sign, as barycentric rows along outward normals do), or its diagonal.
+    """
+    if rule == "diagonal":
+        return np.asarray(H.multiply(H).T @ rinv).ravel()
+    Ha = abs(H)
+    return np.asarray(Ha.T @ (rinv * (Ha @ np.ones(H.shape[1])))).ravel()
 
 
 def _frame(method):
@@ -226,6 +241,11 @@ class Fuser:
         self.edge = template.mean_edge_length
         self.kf: InformationKalmanFilter | None = None
         self.lam = None
+        #: Lumped diagonal of the data *noise* the filter took in, ``sum_k lump(H_k^T R_k^-1 C_k
+        #: R_k^-1 H_k)`` at the nominal sigma: equal to its data information unless rows stand
+        #: for several returns (subsampled frames, depth samples weighted by their pixels), whose
+        #: noise is that of one return.  Used by :func:`surfkf.calibration.calibrated_fuser_variance`.
+        self.noise_information = None
         self.time = None
         self.frames_done = 0
         self._rng = as_rng(self.settings.seed)
@@ -263,6 +283,7 @@ class Fuser:
         # The hierarchy comes from a data-independent matrix (prior plus the typical data
         # information per vertex), so a resumed run rebuilds exactly the same one.
         self.kf.prepare_solver((K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr())
+        self.noise_information = np.zeros(n)
 
     def _near_null(self) -> dict:
         """Near-null space of the update solver's smoothed aggregation.
@@ -355,7 +376,7 @@ class Fuser:
         stats.points_used = int(P.shape[0])
 
         def linearize(mesh):
-            return self._measure(mesh, P, s), s, scale
+            return self._measure(mesh, P, s), s, scale, scale  # a kept point: its own noise, `scale` x weight
 
         self._iterated_update(linearize, stats)
         return self._finish(stats, t0)
@@ -422,10 +443,15 @@ class Fuser:
         if not self._advance(t) or n_returns == 0:
             return self._finish(stats, t0)
 
+        # Noise of a row relative to its information: a sample standing for p > 1 pixels has the
+        # noise of one (bilinear: sum b_k^2, 4/9 on average) lookup, but where samples are denser
+        # than pixels they read the same pixels, and together carry those pixels' noise once.
+        beta = BILINEAR_NOISE if bilinear else 1.0
+
         def linearize(mesh):
             a = associate(mesh)
             stats.points_used = a.m
-            return a.measurement, a.sigma, a.pixels
+            return a.measurement, a.sigma, a.pixels, np.maximum(1.0, beta * a.pixels)
 
         self._iterated_update(linearize, stats)
         return self._finish(stats, t0)
@@ -433,16 +459,17 @@ class Fuser:
     # -- the shared parts of a frame ----------------------------------------------------------
     def _frame_state(self):
         kf = None if self.kf is None else self.kf.snapshot()
+        noise = None if self.noise_information is None else self.noise_information.copy()
         return (kf, self.time, self.frames_done, self._rng.bit_generator.state,
-                self.lam, getattr(self, "process_noise", None))
+                self.lam, getattr(self, "process_noise", None), noise)
 
     def _restore_frame_state(self, saved) -> None:
-        kf, self.time, self.frames_done, rng_state, lam, q = saved
+        kf, self.time, self.frames_done, rng_state, lam, q, noise = saved
         self._rng.bit_generator.state = rng_state
         if kf is None:  # the failed frame was the one that built the filter
-            self.kf, self.lam = None, None
+            self.kf, self.lam, self.noise_information = None, None, None
             return
-        self.lam, self.process_noise = lam, q
+        self.lam, self.process_noise, self.noise_information = lam, q, noise
         self.kf.restore(kf)
 
     def _check_time(self, t) -> float:
@@ -469,16 +496,19 @@ class Fuser:
     def _iterated_update(self, linearize, stats: FrameStats) -> None:
         """The iterated EKF update of one frame (eqs. 30-31), committed to the filter.
 
-        ``linearize(mesh) -> (Measurement, sigma : (p,), scale)`` attaches the frame to a surface;
-        ``scale`` (scalar or per point) multiplies the weights (information a row stands for).
+        ``linearize(mesh) -> (Measurement, sigma : (p,), scale, noise)`` attaches the frame to a
+        surface; ``scale`` (scalar or per point) multiplies the weights (information a row stands
+        for), ``noise`` is the covariance of a row's data term relative to its information
+        (:attr:`noise_information`).
         """
         snap = self.kf.snapshot()
         u = np.array(self.kf.mean)
         total_it = 0
         info = None
         robust = None
+        committed = None
         for it in range(int(self.settings.iterations)):
-            meas, s, scale = linearize(self.template.with_vertices(self.vertices(u)))
+            meas, s, scale, noise = linearize(self.template.with_vertices(self.vertices(u)))
             if meas.m == 0:
                 break  # nothing attached (at the first linearization: a frame without data)
             if it:
@@ -494,6 +524,7 @@ class Fuser:
                     stats.noise_scale, stats.outlier_fraction = 1.0, float(self.settings.outliers)
             rows_per_point = meas.m // len(s)
             Rinv = meas.Rinv * w * (np.repeat(scale, rows_per_point) if np.ndim(scale) else scale)
+            committed = meas.H, Rinv * w * (np.repeat(noise, rows_per_point) if np.ndim(noise) else noise)
             if it == 0:
                 stats.residual_rms = float(np.sqrt(np.mean(meas.r**2)))
             # Iterated EKF: linearized at u, d_lin - H u_pred = r + H (u - u_pred)   (eqs. 30-31)
@@ -508,6 +539,8 @@ class Fuser:
                 break
         if info is not None:
             stats.residual_rms_after = info.residual_rms_after
+        if committed is not None:
+            self.noise_information = self.noise_information + _lumped_rows(*committed, self.kf.data_information)
         stats.solver_iterations = total_it
 
     def _robust_weights(self, meas, s, params=None):
@@ -546,6 +579,7 @@ class Fuser:
         snap.pop("information")  # a string (always 'diagonal' here): not storable without pickle
         out = {f"kf_{k}": np.asarray(v) for k, v in snap.items()}
         out.update(built=np.array(1), lam_density=np.array(self._density()), process_noise=np.array(self.process_noise),
+                   noise_information=np.asarray(self.noise_information),
                    frames_done=np.array(self.frames_done),
                    time=np.array(self.time), rng_state=np.frombuffer(repr(self._rng.bit_generator.state).encode(), np.uint8))
         return out
@@ -566,4 +600,6 @@ class Fuser:
         snap = {k[3:]: np.array(v) for k, v in arrays.items() if k.startswith("kf_")}
         snap["information"] = np.array(self.kf.information)
         self.kf.restore(snap)
+        if "noise_information" in arrays:  # (absent from checkpoints written before 2026-12-14)
+            self.noise_information = np.array(arrays["noise_information"], dtype=np.float64)
         self._rng.bit_generator.state = ast.literal_eval(bytes(arrays["rng_state"]).decode())

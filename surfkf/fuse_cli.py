@@ -28,6 +28,9 @@ __all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
 CHECKPOINT = "checkpoint.npz"
 PREVIEW_FRAMES = 10
 PREVIEW_POINTS = 200_000
+#: Failures of the calibrated variance that fall back to the posterior (with a warning) instead of
+#: losing the run's output: bad systems (factorization), numerical trouble, memory.
+CALIBRATION_ERRORS = (InputError, ValueError, ArithmeticError, RuntimeError, MemoryError, np.linalg.LinAlgError)
 
 
 def add_fuse_parser(sub, add_model_options) -> None:
@@ -79,10 +82,11 @@ def add_fuse_parser(sub, add_model_options) -> None:
                    help="posterior variance method for the outputs [default: auto]")
     p.add_argument("--posterior-variance", action="store_true",
                    help="write surface.ply's 'variance' as the posterior diag(S^-1) along the normal instead of the "
-                        "calibrated per-vertex mean squared error (noise level from the residuals, the filter's "
-                        "recursion replayed over all frames at the end, discretization offset; docs/uncertainty.md). "
-                        "The calibrated variance is the default with --memory sticky; rest/blend memory and "
-                        "--save-frames outputs always carry the posterior")
+                        "calibrated per-vertex mean squared error (noise level from the residuals of all frames, "
+                        "re-read at the end; the estimate's noise under the filter's own information; "
+                        "discretization offset; docs/uncertainty.md). The calibrated variance is the default with "
+                        "--memory sticky; rest/blend memory and --save-frames outputs always carry the posterior "
+                        "(computed by --variance's method)")
     p.set_defaults(func=run_fuse)
 
 
@@ -275,11 +279,12 @@ def _run_fuse(args) -> int:
               "--resume", file=sys.stderr)
         return 130
     bar.close()
+    checkpoint()  # every frame is in: an interrupt during the variance loses nothing (--resume writes it)
     calibration = None
     if calibrated:
         try:
             cal = _calibrated_variance(fuser, seq, args, default_sigma)
-        except InputError as e:  # e.g. a system the sparse factorization cannot take
+        except CALIBRATION_ERRORS as e:  # e.g. a system the sparse factorization cannot take
             print(f"surfkf: warning: calibrated variance failed ({e}); writing the posterior variance", file=sys.stderr)
             calibrated = False
         else:
@@ -289,7 +294,6 @@ def _run_fuse(args) -> int:
             write_mesh_ply(outdir / "surface.ply", fuser.vertices(), fuser.template.F, {"variance": cal.variance})
     if not calibrated:
         _write_surface(outdir / "surface.ply", fuser, args.variance)
-    checkpoint()
     write_json(outdir / "report.json", dict(
         command="fuse", inputs=[str(x) for x in args.inputs], n_frames=len(seq),
         n_vertices=fuser.template.n_vertices, template=str(args.template), template_kind=template_kind_used,

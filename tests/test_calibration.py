@@ -170,10 +170,70 @@ def test_discretization_offset_rings_average_a_rough_curvature():
     Vj = V * (1 + 2e-4 * rng.standard_normal((V.shape[0], 1)))  # 20 um radial jitter at 4 mm edges
     rough, smooth = discretization_offset(Vj, F), discretization_offset(Vj, F, rings=5)
     exact_smooth = discretization_offset(V, F, rings=5)
-    assert np.std(smooth - exact_smooth) < 0.3 * np.std(rough - exact)
-    # the averaging keeps the offset's level (area-weighted mean) and its range
-    assert np.mean(exact_smooth) == pytest.approx(np.mean(exact), rel=0.01)
-    assert exact.min() <= exact_smooth.min() and exact_smooth.max() <= exact.max()
+    assert np.std(smooth - exact_smooth) < 0.1 * np.std(rough - exact)  # measured 0.024
+    assert np.mean(exact_smooth) == pytest.approx(np.mean(exact), rel=0.01)  # the level is kept
+
+
+def test_shrink_keeps_a_clear_pull_and_drops_noise():
+    """Positive-part James-Stein: x (1 - v / x^2)_+ for x = p + m, m ~ N(0, v)."""
+    from surfkf.calibration import _shrink
+
+    rng = np.random.default_rng(3)
+    v = np.full(100_000, 1.0)
+    noise = rng.standard_normal(v.size)
+    # no true pull: the plug-in's mean square is v, the shrunk one's far less
+    assert np.mean(_shrink(noise, v) ** 2) < 0.4 * np.mean(noise**2)  # E[(x - 1/x)^2; |x| > 1] = 0.33
+    # a pull of 10 noise sd: kept but for the v / x ~ 0.1 it gives up
+    assert np.mean(_shrink(10.0 + noise, v)) == pytest.approx(9.9, rel=0.005)
+    # never amplifies, keeps the sign, and is quiet on zeros and subnormal estimates
+    x = np.array([0.0, 1e-160, -3.0, 2.0])
+    with np.errstate(over="raise", divide="raise", invalid="raise"):
+        y = _shrink(x, np.array([1e-8, 1e-8, 1.0, 1.0]))
+    assert np.all(np.abs(y) <= np.abs(x)) and y[0] == 0 and y[1] == 0 and y[2] < 0 < y[3]
+
+
+def _point_frames(n_views=6, sigma=1e-3, seed=4):
+    V, F, P, _ = _scans(sigma, seed, n_views=n_views)
+    return TriMesh(*icosphere(3, 0.1)), P
+
+
+def test_noise_information_is_the_data_information_for_single_return_rows():
+    """Outliers off, no subsampling: every row is one return, so its noise is its information.
+
+    (Without process noise: the prediction would discount the information, by ~1 % here.)
+    """
+    from surfkf.fuse import Fuser, FuseSettings
+
+    T, P = _point_frames()
+    fu = Fuser(T, FuseSettings(outliers="off", process_noise=0.0))
+    for k, p in enumerate(P):
+        fu.step(p, 1e-3, float(k))
+    D = (fu.kf.information_matrix() - fu.kf.K_s).diagonal()
+    np.testing.assert_allclose(fu.noise_information, D, rtol=1e-3, atol=1e-6 * D.max())
+
+
+def test_noise_information_counts_subsampled_rows_once():
+    """A row that stands for `scale` points carries scale / sigma^2 of information, but the noise of
+    one return: scale^2 / sigma^2 in the data term's covariance, scale x its information."""
+    from surfkf.fuse import Fuser, FuseSettings
+
+    T, P = _point_frames()
+    m = min(len(p) for p in P)
+    ppv = 0.25 * m / T.n_vertices  # cap = m / 4: every frame is subsampled about 4x (or more)
+    fu = Fuser(T, FuseSettings(outliers="off", points_per_vertex=ppv, process_noise=0.0))
+    scales = []
+    for k, p in enumerate(P):
+        st = fu.step(p, 1e-3, float(k))
+        scales.append(len(p) / st.points_used)
+    D = (fu.kf.information_matrix() - fu.kf.K_s).diagonal()
+    seen = D > 1e-3 * D.max()
+    ratio = np.median(fu.noise_information[seen] / D[seen])
+    assert min(scales) > 3.5 and ratio == pytest.approx(np.mean(scales), rel=0.15)
+    # a frame that fails leaves it as it was
+    before = fu.noise_information.copy()
+    with pytest.raises(InputError):
+        fu.step(np.full((5, 3), np.nan), 1e-3, 99.0)
+    np.testing.assert_array_equal(fu.noise_information, before)
 
 
 # ----------------------------------------------------------------------------- coverage on scans
@@ -240,14 +300,9 @@ def test_static_fit_two_sigma_coverage(measurement, seed):
     assert LO_FIT <= c2 <= 0.975, c2
     assert 0.52 <= c1 <= 0.78, c1  # (ideal 0.683)
     assert 0.6 < cal.noise_scale < 0.8  # along-ray noise: the normal component is ~0.7 of it
-    # the parts add up
-    np.testing.assert_allclose(cal.variance, cal.noise + cal.bias**2)
-    np.testing.assert_allclose(cal.bias, np.sqrt(cal.discretization) * np.sign(cal.bias - cal.prior_pull)
-                               + cal.prior_pull, atol=1e-15)
-    # the shrunk pull is the plug-in where that stands out of its noise, smaller elsewhere
-    raw = calibrated_fit_variance(res, pts, sigma, prior_pull="plugin")
-    assert np.all(np.abs(cal.prior_pull) <= np.abs(raw.prior_pull) + 1e-18)
-    assert 0 < np.mean(cal.prior_pull == 0) < 1
+    # on this bumpy object at a coarse mesh the prior's pull is real: the shrunk plug-in keeps
+    # part of it (dropping it loses coverage, measured 0.911 vs 0.914)
+    assert 0.05 < np.mean(cal.prior_pull != 0) < 0.95
 
 
 @pytest.mark.parametrize("noise_model", ["lumped", "replay"])

@@ -75,9 +75,9 @@ def test_fuse_example_outputs(tmp_path):
     assert rep["template_kind"] == "implicit"
     # sticky memory (the default): surface.ply carries the calibrated MSE, the frames the posterior
     assert rep["variance"] == "calibrated" and 0.2 < rep["calibration"]["noise_scale"] < 2.0
-    last = read_mesh_data(frames_dir := out / "frames" / "000009.ply").vertex_properties["variance"]
+    last = read_mesh_data(out / "frames" / "000009.ply").vertex_properties["variance"]
     cal = md.vertex_properties["variance"]
-    assert frames_dir.exists() and np.all(np.isfinite(cal)) and np.all(cal > 0)
+    assert np.all(np.isfinite(cal)) and np.all(cal > 0)
     assert not np.allclose(cal, last)
     frames = sorted((out / "frames").iterdir())
     assert [f.name for f in frames] == [f"{i:06d}.ply" for i in range(10)]
@@ -366,7 +366,7 @@ def test_fit_calibrated_variance_tracks_the_true_error(tmp_path):
     run("fit", cloud, "-o", tmp_path / "cal.ply", *common, "--report", tmp_path / "r.json", check=0)
     assert json.loads((tmp_path / "p.json").read_text())["variance"] == "posterior"
     p = run("fit", cloud, "-o", tmp_path / "x.ply", *common, "--posterior-variance", "--calibrated-variance")
-    assert_clean_failure(p, "exclude each other")
+    assert p.returncode == 2 and "not allowed with" in p.stderr and "Traceback" not in p.stderr
     post = read_mesh_data(tmp_path / "post.ply").vertex_properties["variance"]
     cal = read_mesh_data(tmp_path / "cal.ply")
     var = cal.vertex_properties["variance"]
