@@ -564,9 +564,9 @@ def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVaria
     Ad.data[np.abs(Ad.data) < 1e-13 * np.abs(A.data).max()] = 0.0
     Ad.eliminate_zeros()
     r, faces = _normal_residuals(points, mesh.V, mesh.F)
-    meas = getattr(result, "measurement", None)
-    if meas is not None and "data_rows" not in options:
-        options["data_rows"] = (meas.H, meas.Rinv)  # the fit's own final data rows: no factorization of A_d
+    # (``data_rows=(result.measurement.H, result.measurement.Rinv)`` samples from the fit's own
+    # rows instead of factorizing A_d: slower here, ~24 rows per unknown x 32 samples -- measured
+    # 1.9 s against 0.74 s for the factorization on the bunny's 44k-vertex fit.)
     return calibrated_normal_variance(A, Ad, mesh.V, mesh.F, r, sigma, faces=faces, prior_force=force, **options)
 
 
