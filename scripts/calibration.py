@@ -2,12 +2,13 @@
 """Calibration of the reported posterior variance on synthetic scans with known noise (issue #5).
 
     python scripts/calibration.py [--quick] [--objects blob0 ...] [--sigmas 1 ...]
-                                  [--resolutions default 2562 ...] [--methods spring ...]
+                                  [--resolutions default 2562 ...] [--methods spring ...] [--width 160]
 
 For every object x noise level x resolution x method it simulates 12 all-round depth scans
 (``surfkf.simulate.static_sequence``, 160 x 120 px, along-ray Gaussian noise ``sigma``), runs
 the fit (``fit_surface``; springs, point-to-plane, slippery springs) or the sequential fusion
-(``Fuser`` over the frames) with DEFAULT settings from the template the CLI would build (``surfkf
+(``Fuser.step`` over the frames' points, or ``Fuser.step_depth`` over the depth images with
+``fuse-depth``) with DEFAULT settings from the template the CLI would build (``surfkf
 fit``: the implicit template; ``surfkf fuse``: :func:`surfkf.fuse_template.fuse_template`, the
 implicit template low-pass filtered), normals oriented toward each camera, and compares every vertex's true error --
 its signed distance to the ground-truth surface -- with the reported standard deviation along
@@ -35,7 +36,9 @@ import time
 import numpy as np
 
 OBJECTS = ("blob0", "blob3", "ellipsoid", "rounded-box")
-METHODS = ("spring", "point-to-plane", "slippery", "fuse")
+METHODS = ("spring", "point-to-plane", "slippery", "fuse", "fuse-depth")
+#: Image width of the simulated scans (height 3/4 of it); --width.
+SCAN = {"width": 160}
 TRUTH_LEVEL = 6  # 40962-vertex ground truth: its own chord error (~5 um) is far below the errors
 
 
@@ -60,7 +63,9 @@ def make_object(name: str):
 def simulate(V, F, sigma: float, seed: int):
     from surfkf.simulate import depth_scan_to_points, static_sequence
 
-    seq = static_sequence(V, F, 12, rng=seed, sigma=sigma)
+    from surfkf.simulate import Intrinsics
+
+    seq = static_sequence(V, F, 12, rng=seed, sigma=sigma, intrinsics=Intrinsics.from_fov(SCAN["width"], SCAN["width"] * 3 // 4, 40.0))
     scans = [depth_scan_to_points(fr.scan) for fr in seq.frames]
     origins = np.array([fr.scan.camera.center for fr in seq.frames])
     return [s.points_world for s in scans], origins, seq
@@ -79,7 +84,7 @@ def cli_template(kind, P, origins, nominal, resolution):
     Q = np.vstack(P)
     if resolution is None:
         resolution = _target_vertices(Q.shape[0], None)
-    if kind == "fuse":
+    if kind.startswith("fuse"):
         return fuse_template(Q, N, FuseSettings(), origins=origins, sigma=nominal, resolution=resolution)[1]
     keep = ~isolated_points(Q)
     return implicit_or_sphere("auto", Q[keep], N[keep], resolution=resolution)[1]
@@ -101,9 +106,19 @@ def run_fuse(P, template, nominal):
     return fuser
 
 
-def estimate(kind, P, template, nominal):
-    if kind == "fuse":
-        fu = run_fuse(P, template, nominal)
+def run_fuse_depth(seq, template, nominal):
+    """``surfkf fuse``'s path for depth frames: projective association (Fuser.step_depth)."""
+    from surfkf.fuse import Fuser
+
+    fuser = Fuser(template)
+    for k, fr in enumerate(seq.frames):
+        fuser.step_depth(fr.scan.depth, fr.scan.camera.intrinsics, fr.scan.camera.pose, nominal, float(k))
+    return fuser
+
+
+def estimate(kind, P, template, nominal, seq=None):
+    if kind.startswith("fuse"):
+        fu = run_fuse_depth(seq, template, nominal) if kind == "fuse-depth" else run_fuse(P, template, nominal)
         return fu, fu.vertices(), fu.template.F
     res = run_fit(P, template, nominal, kind)
     return res, res.V, res.F
@@ -114,7 +129,7 @@ def calibrated(kind, est, P, nominal):
 
     pts = np.vstack(P)
     sig = np.full(pts.shape[0], nominal)
-    if kind == "fuse":
+    if kind.startswith("fuse"):
         return calibration.calibrated_fuser_variance(est, [(p, nominal) for p in P])
     return calibration.calibrated_fit_variance(est, pts, sig)
 
@@ -124,15 +139,15 @@ def one_case(obj, sigma, resolution, kind, seed, with_cal=True):
     from surfkf.uncertainty import coverage
 
     Vt, Ft = make_object(obj)
-    P, origins, _ = simulate(Vt, Ft, sigma, seed)
-    P0, _, _ = simulate(Vt, Ft, 0.0, seed)
+    P, origins, seq = simulate(Vt, Ft, sigma, seed)
+    P0, _, seq0 = simulate(Vt, Ft, 0.0, seed)
     t0 = time.perf_counter()
     T = cli_template(kind, P, origins, sigma, resolution)
-    est, V, F = estimate(kind, P, T, sigma)
+    est, V, F = estimate(kind, P, T, sigma, seq)
     seconds = time.perf_counter() - t0
     var = est.normal_variance()
     # the noise-free reference starts from the same template: its error is the bias of the pipeline
-    _, V0, _ = estimate(kind, P0, T, sigma)
+    _, V0, _ = estimate(kind, P0, T, sigma, seq0)
     e = signed_distances(V, Vt, Ft)
     e0 = signed_distances(V0, Vt, Ft) if V0.shape == V.shape else np.zeros_like(e)
     std = np.sqrt(np.maximum(var, 1e-30))
@@ -176,8 +191,11 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     ap.add_argument("--seeds", nargs="+", type=int, default=[1])
     ap.add_argument("--raw-only", action="store_true", help="skip the calibrated variance")
+    ap.add_argument("--width", type=int, default=SCAN["width"],
+                    help=f"image width of the scans, height 3/4 of it [{SCAN['width']}]")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    SCAN["width"] = int(args.width)
     if args.quick:
         args.objects, args.sigmas, args.resolutions, args.methods = ["blob0"], [1.0], ["default"], ["spring", "fuse"]
     rows = []
