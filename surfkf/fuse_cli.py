@@ -70,7 +70,8 @@ def add_fuse_parser(sub, add_model_options) -> None:
                         "proportional to the surface) or attach back-projected points to their closest surface "
                         "points [default: projective]")
     p.add_argument("--template-smoothing", type=_nonneg_float, default=TEMPLATE_PRIOR_SMOOTHING, metavar="LENGTHS",
-                   help="low-pass the implicit template by a thin-plate prior at this many smoothing lengths before fusing "
+                   help="low-pass the implicit (or pre-fitted sphere/plane) template by a thin-plate prior at this many "
+                        "smoothing lengths before fusing "
                         "(0: off; less keeps fine detail of clean real scans, more averages noisy ones) "
                         f"[default: {TEMPLATE_PRIOR_SMOOTHING:g}]")
     p.add_argument("--save-frames", action="store_true", help="write OUTDIR/frames/NNNNNN.ply after every frame")

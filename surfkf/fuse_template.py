@@ -9,7 +9,10 @@ points (and outward normals) of the first frames:
   the filter's prior acts on the deformation from the template, so it would otherwise keep the
   template's own fine-scale error;
 * a generated sphere or plane: fitted robustly to the preview first, so the filter starts near
-  the data and its rest shape is the object as first seen;
+  the data and its rest shape is the object as first seen, then low-pass filtered the same way
+  (the fit follows the preview's noise at the mesh scale: measured on a one-sided bumpy patch,
+  fused RMS error 0.250 -> 0.224 mm and calibrated 2-sigma coverage 0.836 -> 0.930; all-round
+  blob with ``--template sphere`` 0.060 -> 0.056 mm chamfer);
 * a template file: used as it is, its faces turned outward if a closed one is wound inward
   (projective association culls back faces); the vertex order is kept.
 """
@@ -22,7 +25,7 @@ from .surface import TriMesh
 
 __all__ = ["TEMPLATE_PRIOR_SMOOTHING", "fuse_template"]
 
-#: The implicit template is low-pass filtered by a thin-plate prior at this many smoothing
+#: The implicit (and a pre-fitted sphere or plane) template is low-pass filtered by a thin-plate prior at this many smoothing
 #: lengths (surfkf.prior.prior_smoothed).  Measured (fused chamfer, defaults otherwise):
 #: synthetic blob with 5 % ray outliers 0.080 -> 0.060 mm, bundled example 0.099 -> 0.073,
 #: bunny 0.078 -> 0.093 (surfkf fuse; in a script, 1.0: 0.067 / 0.082 / 0.083;
@@ -51,7 +54,8 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
     sigma : float
         Range noise of the pre-fit (metres).
     template_smoothing : float
-        Smoothing lengths of the implicit template's low-pass (0: none).
+        Smoothing lengths of the low-pass of the implicit and the pre-fitted sphere/plane
+        templates (0: none).
 
     Returns
     -------
@@ -85,7 +89,7 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
     if kind in ("sphere", "plane"):
         mesh = fit_surface(P0, sigma, mesh, prior=settings.prior, smoothing=settings.smoothing,
                            outliers=settings.outliers, max_iterations=40).mesh
-    elif kind == "implicit" and template_smoothing > 0:
+    if kind in ("implicit", "sphere", "plane") and template_smoothing > 0:
         from .prior import prior_smoothed
 
         ell = settings.smoothing or mesh.mean_edge_length

@@ -476,7 +476,15 @@ class MapSolver:
                 B = B[:, None]
             if B.shape[0] != n:
                 raise InputError(f"near_null_space: expected {n} rows, got shape {B.shape}")
-            return np.ascontiguousarray(B)
+            if not np.isfinite(B).all():
+                raise InputError("near_null_space: expected finite values")
+            # Its span, rank-revealed: dependent columns would give the tentative prolongator
+            # zero columns and the hierarchy a singular coarse level.
+            U, sv, _ = np.linalg.svd(B, full_matrices=False)
+            keep = sv > 1e-8 * max(float(sv[0]) if sv.size else 0.0, 1e-300)
+            if not keep.any():
+                raise InputError("near_null_space: all columns are zero")
+            return np.ascontiguousarray(U[:, keep] * np.sqrt(n))
         cols = [np.ones(n)]
         if coordinates is not None:
             X = np.asarray(coordinates, dtype=np.float64)
@@ -484,11 +492,15 @@ class MapSolver:
                 X = X[:, None]
             if X.shape[0] != n:
                 raise InputError(f"coordinates: expected {n} rows, got shape {X.shape}")
-            for c in X.T:
-                c = c - c.mean()
-                s = np.sqrt(np.mean(c * c))
-                if s > 0:  # a flat axis (z of a planar grid) adds nothing
-                    cols.append(c / s)
+            # The affine fields' span, rank-revealed: a planar mesh in 3-D (a tilted plane
+            # template) has three coordinates but only two independent directions, and a
+            # dependent column would leave the tentative prolongator with zero columns (a
+            # singular coarse level).  Principal directions, each at unit RMS.
+            Xc = X - X.mean(axis=0)
+            if Xc.shape[1]:
+                U, sv, _ = np.linalg.svd(Xc, full_matrices=False)
+                keep = sv > 1e-8 * max(float(sv[0]), 1e-300)
+                cols.extend(U[:, k] * np.sqrt(n) for k in np.flatnonzero(keep))
         return np.ascontiguousarray(np.column_stack(cols))
 
     def _build(self):

@@ -257,3 +257,34 @@ def test_rejected_update_changes_nothing():
     with pytest.raises(InputError):
         s.update(A2, lumped=np.full(A2.shape[0], np.nan))
     assert s.A is before and s.ml.levels[0].A is before
+
+
+def test_tilted_planar_mesh_coordinates_give_a_full_rank_near_null_space():
+    """A planar mesh in 3-D has three coordinates but two directions: {1, x, y, z} is rank 3.
+
+    The dependent column used to leave the tentative prolongator with zero columns, a singular
+    coarse level and 'Factor is exactly singular' (a one-sided fit with a plane template).
+    """
+    from surfkf.mesh_energy import thin_plate_energy
+    from surfkf.shapes import grid_patch
+
+    V, F = grid_patch(61, 61, 0.3)
+    R = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
+    V = V @ R.T + 0.1  # tilted, shifted: x, y, z all vary, affinely dependent
+    K = thin_plate_energy(V, F)
+    rng = np.random.default_rng(1)
+    d = (rng.random(V.shape[0]) < 0.5) * 1e3
+    A = (K + sp.diags(d + 1e-9)).tocsr()
+    b = rng.standard_normal(V.shape[0])
+    B = MapSolver._near_null(V.shape[0], V, None)
+    assert B.shape[1] == 3 and np.linalg.matrix_rank(B) == 3
+    old = np.column_stack([np.ones(V.shape[0])] + [(c - c.mean()) / c.std() for c in V.T])
+    assert np.linalg.matrix_rank(old) == 3 < old.shape[1]  # the basis the solver used to get
+    ref = spd_solve(A, b)
+    # from the coordinates, or given that dependent basis (its span is taken): both solve
+    for kw in (dict(coordinates=V), dict(near_null_space=old)):
+        x, info = MapSolver(A, order=2, rtol=1e-10, method="sa", **kw).solve(b)
+        np.testing.assert_allclose(x, ref, rtol=1e-6, atol=1e-9 * np.abs(ref).max())
+        assert info.converged and info.iterations < 60
+    with pytest.raises(InputError, match="zero"):
+        MapSolver(A, order=2, near_null_space=np.zeros((V.shape[0], 2)), method="sa")
