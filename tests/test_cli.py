@@ -380,3 +380,32 @@ def test_fit_calibrated_variance_tracks_the_true_error(tmp_path):
     assert np.median(var) < np.median(post)
     assert np.mean(np.abs(err) < 2 * np.sqrt(post)) == 1.0
     assert 0.88 < np.mean(np.abs(err) < 2 * np.sqrt(var)) < 0.995
+
+
+def test_one_sided_scans_fit_and_fuse_on_a_plane_patch(tmp_path):
+    """Data seen from one side: auto picks an open plane patch (a tilted planar template of more
+    than DIRECT_THRESHOLD vertices, multigrid: this used to fail with a singular coarse level)."""
+    from surfkf.shapes import grid_patch
+    from surfkf.simulate import Camera, Frame, Intrinsics, look_at, scan_depth, write_sequence
+
+    V, F = grid_patch(121, 121, 0.3)
+    V[:, 2] = 0.01 * np.sin(2 * np.pi * V[:, 0] / 0.15) * np.cos(2 * np.pi * V[:, 1] / 0.2)
+    K = Intrinsics.from_fov(160, 120, 40.0)
+    rng = np.random.default_rng(2)
+    eyes = [(0.05, 0.0, 0.45), (-0.08, 0.06, 0.42), (0.0, -0.09, 0.44)]
+    frames = []
+    for k, e in enumerate(eyes):
+        cam = Camera(K, look_at(e, (0, 0, 0), up=(0, 1, 0)))
+        frames.append(Frame(float(k), cam, scan_depth(V, F, cam, sigma=1e-3, rng=rng)))
+    man = write_sequence(tmp_path / "scans", frames, kind="points")
+    run("fit", man, "-o", tmp_path / "fit.ply", "--resolution", 6000, "--report", tmp_path / "fit.json", "--quiet",
+        check=0)
+    run("fuse", man, "-o", tmp_path / "fuse", "--resolution", 6000, "--quiet", check=0)
+    assert json.loads((tmp_path / "fuse" / "report.json").read_text())["template_kind"] == "plane"
+    for ply in (tmp_path / "fit.ply", tmp_path / "fuse" / "surface.ply"):
+        md = read_mesh_data(ply)
+        assert md.V.shape[0] > 4000 and not is_closed(md.F)
+        inner = (np.abs(md.V[:, 0]) < 0.12) & (np.abs(md.V[:, 1]) < 0.12)
+        z = 0.01 * np.sin(2 * np.pi * md.V[:, 0] / 0.15) * np.cos(2 * np.pi * md.V[:, 1] / 0.2)
+        assert np.sqrt(np.mean((md.V[inner, 2] - z[inner]) ** 2)) < 1e-3  # the waves are followed
+        assert np.all(md.vertex_properties["variance"] > 0)
