@@ -42,12 +42,13 @@ def surrounds(points, origins=None, *, bins: int = 12, coverage: float = 0.6) ->
         O = np.asarray(origins, float).reshape(-1, 3)
         # Origins inside the data (scan-frame origins, e.g. Stanford .conf poses) say nothing
         # about where the sensor was: judge from the points then.
-        reach = np.linalg.norm(P - c, axis=1).max()
+        # (99th percentile: a few gross outliers far out must not hide real sensors)
+        reach = float(np.percentile(np.linalg.norm(P - c, axis=1), 99))
         if len(O) < 3 or np.linalg.norm(O - c, axis=1).min() <= reach:
             origins = None
     D = (np.asarray(origins, float) if origins is not None else P) - c
     D = D[np.linalg.norm(D, axis=1) > 0]
-    if D.shape[0] < 4:
+    if D.shape[0] < (3 if origins is not None else 4):  # three sensors around can surround
         return False
     D /= np.linalg.norm(D, axis=1, keepdims=True)
     # Equal-area bins: uniform in z = cos(theta) and in azimuth.

@@ -92,6 +92,19 @@ def test_fit_plane_template_noisy_plane():
     assert not res.mesh.is_closed
 
 
+def test_three_sensors_around_surround_and_three_on_one_side_do_not():
+    """Sensor origins decide (their resultant); three views 120 degrees apart see all round."""
+    P = _sphere_points(3000)
+    c = np.array([0.3, -0.2, 1.0])  # the points' centre
+    ring = c + [(0.5 * np.cos(a), 0.5 * np.sin(a), 0.2 * (-1) ** k) for k, a in enumerate(np.radians([0, 120, 240]))]
+    side = c + [(0.5 * np.cos(a), 0.5 * np.sin(a), 0.1) for a in np.radians([-20, 0, 20])]
+    assert surrounds(P, ring)
+    assert not surrounds(P, side)
+    # a few gross outliers far out (beyond the sensors) do not make the sensors look "inside"
+    Pout = np.vstack([P, c + [[3.0, 0.0, 0.0], [0.0, -2.5, 1.0]]])
+    assert surrounds(Pout, ring)
+
+
 def test_template_auto_chooses_sphere_for_all_round_data():
     P = _sphere_points(3000)
     assert surrounds(P)
