@@ -226,8 +226,9 @@ def noise_scale(residuals, sigma, gamma: float = 0.0, *, clip: float = 5.0, iter
 
     ``s^2 = sum (r_i / sigma_i)^2 / (m - gamma)`` (MacKay's fixed point ``sigma^2 = E_d / (m -
     gamma)`` with ``R = s^2 R_0``, Section 3), on the residuals within ``clip * s`` (gross
-    outliers are not sensor noise; re-estimated ``iterations`` times, ``gamma`` scaled with the
-    kept fraction, and the truncated Gaussian's second moment corrected).
+    outliers are not sensor noise; started from the median absolute residual, re-estimated
+    ``iterations`` times, ``gamma`` scaled with the kept fraction, and the truncated Gaussian's
+    second moment corrected).
 
     Parameters
     ----------
@@ -255,7 +256,12 @@ def noise_scale(residuals, sigma, gamma: float = 0.0, *, clip: float = 5.0, iter
     gamma = float(gamma)
     if not (0 <= gamma < m):
         raise InputError(f"gamma: expected 0 <= gamma < {m}, got {gamma}")
-    s = float(np.sqrt(np.sum(z * z) / (m - gamma)))
+    # Start from the median absolute residual (a Gaussian's 0.6745 sigma): robust to up to half
+    # the points being gross outliers, where the plain mean square would keep them all inside
+    # the clip (20 % ray outliers gave s = 40 instead of 0.7).
+    s = float(np.median(np.abs(z)) / 0.6745) * np.sqrt(m / (m - gamma))
+    if not s > 0:
+        s = float(np.sqrt(np.sum(z * z) / (m - gamma)))
     c = float(clip)
     # second moment of a unit Gaussian truncated to |z| < c
     trunc = 1.0 - 2.0 * c * np.exp(-0.5 * c * c) / np.sqrt(2 * np.pi) / erf(c / np.sqrt(2))

@@ -70,6 +70,11 @@ def test_noise_scale_is_the_ml_fixed_point_of_a_least_squares_fit():
     r_out = r.copy()
     r_out[:60] = 50 * sigma
     assert noise_scale(r_out, sigma, gamma=p) == pytest.approx(0.7, rel=0.03)
+    # nor do many of them, spread over a large range (20 % ray outliers: the plain mean square
+    # kept them all inside its clip and gave s = 40)
+    r_many = r.copy()
+    r_many[: m // 5] = rng.uniform(-300, 300, m // 5) * sigma
+    assert noise_scale(r_many, sigma, gamma=p) == pytest.approx(0.7, rel=0.05)
     with pytest.raises(InputError, match="gamma"):
         noise_scale(r, sigma, gamma=m)
 
