@@ -2,7 +2,8 @@
 """Other objects and views through the real command line: accuracy and calibration (not a unit test).
 
     python scripts/bench_objects.py [--objects torus thinbox peanut blob9] [--views 12 4 3 2]
-                                    [--width 320] [--sigma 1] [--outliers 0.05] [--out DIR]
+                                    [--width 320] [--sigma 1] [--outliers 0.05] [--outlier-mode ray]
+                                    [--sigma-model constant] [--out DIR]
 
 For every object x number of views it simulates all-round depth scans
 (:func:`surfkf.simulate.static_sequence`: a ring of cameras at +-30 degrees elevation, along-ray
@@ -53,7 +54,7 @@ def make_object(name: str):
     raise SystemExit(f"unknown object {name!r}: torus, thinbox, peanut or blob<seed>")
 
 
-def run_case(name, views, width, sigma, outliers, out: Path, seed: int = 5) -> list:
+def run_case(name, views, width, sigma, outliers, out: Path, seed: int = 5, **scan_options) -> list:
     from surfkf.io import read_mesh_data
     from surfkf.metrics import compare_meshes, signed_distances
     from surfkf.simulate import Intrinsics, static_sequence, write_sequence
@@ -61,7 +62,7 @@ def run_case(name, views, width, sigma, outliers, out: Path, seed: int = 5) -> l
 
     V, F = make_object(name)
     seq = static_sequence(V, F, views, intrinsics=Intrinsics.from_fov(width, width * 3 // 4, 40.0), sigma=sigma,
-                          rng=seed, outlier_fraction=outliers)
+                          rng=seed, outlier_fraction=outliers, **scan_options)
     rows = []
     for kind in ("depth", "points"):
         man = write_sequence(out / kind, seq, kind=kind)
@@ -97,6 +98,10 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=320, help="image width (height 3/4 of it) [320]")
     ap.add_argument("--sigma", type=float, default=1.0, help="along-ray noise in mm [1]")
     ap.add_argument("--outliers", type=float, default=0.05, help="gross outlier fraction [0.05]")
+    ap.add_argument("--outlier-mode", choices=("ray", "box"), default="ray",
+                    help="outliers along the rays or uniform in the object's bounding box [ray]")
+    ap.add_argument("--sigma-model", choices=("constant", "range", "incidence", "range_incidence"), default="constant",
+                    help="noise model of surfkf.simulate.scan_depth: constant, growing with the squared range, with the incidence angle [constant]")
     ap.add_argument("--out", default=None, help="work folder [a temporary one]")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -106,7 +111,8 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     for name in args.objects:
         for views in args.views:
-            for r in run_case(name, views, args.width, args.sigma * 1e-3, args.outliers, base / f"{name}_{views}"):
+            for r in run_case(name, views, args.width, args.sigma * 1e-3, args.outliers, base / f"{name}_{views}",
+                              outlier_mode=args.outlier_mode, sigma_model=args.sigma_model):
                 rows.append(r)
                 if r["rc"]:
                     print(f"| {name} | {views} | {r['frames']} | {r['command']} | failed (exit {r['rc']}): "
