@@ -21,8 +21,9 @@ the normal:
 Decomposition: the same pipeline on noise-free scans (same cameras, settings and template) gives the
 *bias* (deterministic error: discretization and prior pull); ``total - bias`` is the noise part.
 Columns: coverage at 1 and 2 reported std (ideal 0.683 / 0.954), RMS of the total / bias /
-noise error, median reported std, ``z = std(e_noise / std_raw)`` (1 when the noise part is
-calibrated), and the calibration's noise scale ``s`` and median discretization std.
+noise error, median reported std, ``z = std(e_noise / std_raw)`` and ``z_cal`` = the same against
+the calibrated noise part (1 when it is calibrated), ``bias_corr`` = correlation of the predicted
+bias with the noise-free error, and the calibration's noise scale ``s`` and median discretization std.
 Prints a Markdown table; ``--json`` also writes the rows.
 """
 
@@ -162,6 +163,8 @@ def one_case(obj, sigma, resolution, kind, seed, with_cal=True):
         cal = calibrated(kind, est, P, sigma)
         cstd = np.sqrt(cal.variance)
         row.update(cal1=coverage(e, cstd, 1.0), cal2=coverage(e, cstd, 2.0), scale=cal.noise_scale,
+                   z_cal=float(np.std((e - e0) / np.sqrt(np.maximum(cal.noise, 1e-30)))),
+                   bias_corr=float(np.corrcoef(e0, cal.bias)[0, 1]) if np.std(cal.bias) > 0 else float("nan"),
                    disc_mm=float(np.median(np.sqrt(cal.discretization)) * 1e3),
                    cal_std_mm=float(np.median(cstd) * 1e3))
     return row
@@ -170,7 +173,8 @@ def one_case(obj, sigma, resolution, kind, seed, with_cal=True):
 COLUMNS = [("object", "{}"), ("sigma_mm", "{:g}"), ("n", "{}"), ("method", "{}"), ("seed", "{}"),
            ("raw1", "{:.3f}"), ("raw2", "{:.3f}"), ("cal1", "{:.3f}"), ("cal2", "{:.3f}"),
            ("rms_mm", "{:.3f}"), ("bias_mm", "{:.3f}"), ("mean_bias_mm", "{:+.3f}"), ("noise_mm", "{:.3f}"),
-           ("std_mm", "{:.3f}"), ("z_noise", "{:.2f}"), ("scale", "{:.2f}"), ("disc_mm", "{:.3f}"),
+           ("std_mm", "{:.3f}"), ("z_noise", "{:.2f}"), ("z_cal", "{:.2f}"), ("bias_corr", "{:.2f}"),
+           ("scale", "{:.2f}"), ("disc_mm", "{:.3f}"),
            ("cal_std_mm", "{:.3f}"), ("seconds", "{:.1f}")]
 
 
