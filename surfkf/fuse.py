@@ -600,6 +600,9 @@ class Fuser:
         snap = {k[3:]: np.array(v) for k, v in arrays.items() if k.startswith("kf_")}
         snap["information"] = np.array(self.kf.information)
         self.kf.restore(snap)
-        if "noise_information" in arrays:  # (absent from checkpoints written before 2026-12-14)
+        if "noise_information" in arrays:
             self.noise_information = np.array(arrays["noise_information"], dtype=np.float64)
+        else:  # a checkpoint written before 2026-12-14: assume one return per row so far
+            S = self.kf.information_matrix()
+            self.noise_information = np.maximum(S.diagonal() - self.kf.K_s.diagonal(), 0.0)
         self._rng.bit_generator.state = ast.literal_eval(bytes(arrays["rng_state"]).decode())

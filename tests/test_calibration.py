@@ -351,3 +351,23 @@ def test_variance_grows_where_data_are_missing_and_shrinks_where_scans_overlap()
     unseen, once, twice = (np.median(std[views == k]) for k in (0, 1, 2))
     assert unseen > 3 * once  # no data: the prior's extrapolation, the whole posterior (measured 4x)
     assert twice < 0.85 * once  # overlapping scans: more information
+
+
+def test_noise_information_survives_a_checkpoint_and_old_checkpoints_assume_one_return_per_row():
+    from surfkf.fuse import Fuser, FuseSettings
+
+    T, P = _point_frames(n_views=3)
+    st = FuseSettings(outliers="off", process_noise=0.0)
+    fu = Fuser(T, st)
+    for k, p in enumerate(P):
+        fu.step(p, 1e-3, float(k))
+    arrays = fu.state_arrays()
+    again = Fuser(T, st)
+    again.load_state(arrays)
+    np.testing.assert_array_equal(again.noise_information, fu.noise_information)
+    arrays.pop("noise_information")
+    old = Fuser(T, st)
+    old.load_state(arrays)
+    D = (old.kf.information_matrix() - old.kf.K_s).diagonal()
+    np.testing.assert_allclose(old.noise_information, D, rtol=1e-12)
+    assert np.all(old.noise_information >= 0) and old.noise_information.max() > 0
