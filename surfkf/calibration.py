@@ -80,10 +80,17 @@ __all__ = [
 ]
 
 
+#: Failures of the calibrated variance that the command line answers with the posterior (and a
+#: warning) instead of losing the run's output: bad systems (factorization), numerical trouble,
+#: memory.
+CALIBRATION_ERRORS = (InputError, ValueError, ArithmeticError, RuntimeError, MemoryError, np.linalg.LinAlgError)
+
+#: The fusion's global noise level is estimated from at most this many residuals (an even
+#: subsample of all frames' points).
+NOISE_SAMPLE = 1_000_000
+
 #: How the prior pull enters the calibrated bias (see :func:`calibrated_normal_variance`).
 PRIOR_PULL = ("shrunk", "plugin", "off")
-#: ``c`` of the pull's shrinkage ``x max(0, 1 - c var / x^2)``.
-PULL_SHRINK = 1.0
 
 #: Rings of neighbours the discretization offset of a fitted mesh is averaged over.  Measured
 #: (scripts/calibration.py, blob0, 1 mm, 15k vertices): the correlation of the predicted offset
@@ -198,7 +205,9 @@ def discretization_offset(V, F, *, rings: int = 0) -> np.ndarray:
     inner[boundary_vertices(F)] = 0.0
     b *= inner
     if rings > 0:
-        G = _vertex_graph(F, n)
+        from .implicit import _adjacency
+
+        G = _ring_graph(_adjacency(F, n)[0])
         w = area * inner  # area-weighted mean over the interior vertices of the neighbourhood
         num, den = b * w, w.copy()
         for _ in range(int(rings)):
@@ -207,15 +216,11 @@ def discretization_offset(V, F, *, rings: int = 0) -> np.ndarray:
     return b
 
 
-def _vertex_graph(F, n: int) -> sp.csr_matrix:
-    """0/1 adjacency of the mesh's vertices including the diagonal (one ring per product)."""
-    F = np.asarray(F)
-    i = np.concatenate([F[:, 0], F[:, 1], F[:, 2], np.arange(n)])
-    j = np.concatenate([F[:, 1], F[:, 2], F[:, 0], np.arange(n)])
-    G = sp.csr_matrix((np.ones(i.size), (i, j)), shape=(n, n))
-    G = G + G.T
-    G.data[:] = 1.0
-    return G
+def _ring_graph(pattern) -> sp.csr_matrix:
+    """0/1 graph of ``pattern``'s structure plus the diagonal: one ring per product."""
+    pattern = sp.csr_matrix(pattern)
+    G = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr), shape=pattern.shape)
+    return ((G + G.T + sp.identity(G.shape[0])) > 0).astype(np.float64).tocsr()
 
 
 # ----------------------------------------------------------------------------- noise level
@@ -316,8 +321,7 @@ def local_noise_scale(residuals, sigma, faces, F, n_vertices: int, pattern, *, g
 def _local_scale(num, cnt, g: float, m: int, gamma: float, pattern, rings: int) -> np.ndarray:
     """:func:`local_noise_scale` from the per-vertex sums of ``z^2`` (``num``) and counts."""
     n_vertices = num.shape[0]
-    G = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr), shape=pattern.shape)
-    G = ((G + G.T + sp.identity(n_vertices)) > 0).astype(np.float64).tocsr()
+    G = _ring_graph(pattern)
     num, cnt = np.asarray(num, dtype=np.float64), np.asarray(cnt, dtype=np.float64)
     for _ in range(int(rings)):
         num, cnt = G @ num, G @ cnt
@@ -330,8 +334,7 @@ def _local_scale(num, cnt, g: float, m: int, gamma: float, pattern, rings: int) 
 
 def _ring_average(pattern: sp.csr_matrix, x: np.ndarray, rings: int) -> np.ndarray:
     """Mean of ``x`` over the ``rings``-ring neighbourhood of every vertex (graph of ``pattern``)."""
-    G = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr), shape=pattern.shape)
-    G = ((G + G.T + sp.identity(G.shape[0])) > 0).astype(np.float64).tocsr()
+    G = _ring_graph(pattern)
     num, den = x.copy(), np.ones_like(x)
     for _ in range(int(rings)):
         num, den = G @ num, G @ den
@@ -339,7 +342,7 @@ def _ring_average(pattern: sp.csr_matrix, x: np.ndarray, rings: int) -> np.ndarr
 
 
 def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0, posterior=None, factor=None,
-                       data_rows=None, _samples: bool = False):
+                       _samples: bool = False):
     """``diag(A^-1 A_d A^-1)``: variance of the MAP estimate caused by the data noise (eq. 12).
 
     Exact ``diag(A^-1)`` (:func:`surfkf.variance.posterior_variance`) times the fraction
@@ -361,9 +364,6 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
         ``diag(A^-1)`` if already computed.
     factor : surfkf.sampling.LDLFactor, optional
         Factorization of ``A`` if already computed.
-    data_rows : (H, Rinv), optional
-        The measurement rows with ``A_data = H^T diag(Rinv) H`` (``Rinv >= 0``): the samples are
-        then ``y = H^T Rinv^1/2 z`` (no factorization of ``A_data``).
 
     Returns
     -------
@@ -390,22 +390,13 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
     if posterior is None:
         posterior = posterior_variance(A, method="auto", rng=rng).variance
     posterior = np.asarray(posterior, dtype=np.float64)
-    rows = None
-    if data_rows is not None:
-        H, rinv = sp.csr_matrix(data_rows[0]), np.asarray(data_rows[1], dtype=np.float64).ravel()
-        if H.shape[1] != n or rinv.shape != (H.shape[0],):
-            raise InputError(f"data_rows: expected H (m, {n}) and Rinv (m,), got {H.shape} and {rinv.shape}")
-        if np.isfinite(rinv).all() and (rinv >= 0).all():
-            rows = H, rinv
-    if rows is not None:
-        H, rinv = rows
-        Y = np.asarray(H.T @ (np.sqrt(rinv)[:, None] * rng.standard_normal((H.shape[0], int(n_samples)))))
-    else:
-        # A_d is singular where no data touch; a negligible ridge makes it factorizable.
-        ridge = 1e-10 * max(float(Ad.diagonal().mean()), 1e-300)
-        Fd = LDLFactor((Ad + sp.diags(np.full(n, ridge))).tocsr())
-        Z = rng.standard_normal((n, int(n_samples)))
-        Y = np.asarray(Fd.L @ (np.sqrt(Fd.d)[:, None] * Z))[Fd.perm]  # covariance A_d (+ ridge)
+    # A_d is singular where no data touch; a negligible ridge makes it factorizable.  (Drawing
+    # y = H^T R^-1/2 z from a fit's rows instead was slower: ~24 rows per unknown x 32 samples,
+    # 1.9 s against 0.74 s for this factorization on the bunny's 44k-vertex fit.)
+    ridge = 1e-10 * max(float(Ad.diagonal().mean()), 1e-300)
+    Fd = LDLFactor((Ad + sp.diags(np.full(n, ridge))).tocsr())
+    Z = rng.standard_normal((n, int(n_samples)))
+    Y = np.asarray(Fd.L @ (np.sqrt(Fd.d)[:, None] * Z))[Fd.perm]  # covariance A_d (+ ridge)
     X = (LDLFactor(A) if factor is None else factor).solve(Y)
     gamma = float(np.mean(np.einsum("ij,ij->j", X, Y)))
     mc = np.mean(X * X, axis=1)
@@ -420,7 +411,7 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
 
 def calibrated_normal_variance(A, A_data, V, F, residuals, sigma, *, faces=None, prior_force=None, n_samples: int = 32,
                                rings: int = 3, rng=0, discretization: bool = True,
-                               prior_pull: str = "shrunk", data_rows=None) -> CalibratedVariance:
+                               prior_pull: str = "shrunk") -> CalibratedVariance:
     """Calibrated mean squared error along the normal, ``s^2 [A^-1 A_d A^-1]_ii + bias_i^2``.
 
     ``bias = b + A^-1 f_p``: the discretization offset (:func:`discretization_offset`) plus the
@@ -454,8 +445,6 @@ def calibrated_normal_variance(A, A_data, V, F, residuals, sigma, *, faces=None,
         How the prior pull ``A^-1 f_p`` enters the bias (with ``prior_force``): shrunk toward 0
         by its own noise variance (:func:`_shrink`; the default), as the raw plug-in, or not at
         all.
-    data_rows : (H, Rinv), optional
-        Rows of ``A_data`` (see :func:`estimator_variance`).
 
     Returns
     -------
@@ -472,7 +461,7 @@ def calibrated_normal_variance(A, A_data, V, F, residuals, sigma, *, faces=None,
         raise InputError(f"prior_pull: expected one of {PRIOR_PULL}, got {prior_pull!r}")
     fac = LDLFactor(A)
     var_noise, frac, gamma, post, X = estimator_variance(A, A_data, n_samples=n_samples, rings=rings, rng=rng,
-                                                         factor=fac, data_rows=data_rows, _samples=True)
+                                                         factor=fac, _samples=True)
     r = np.asarray(residuals, dtype=np.float64).ravel()
     gam = min(gamma, 0.5 * r.size)
     s = noise_scale(r, sigma, gam)
@@ -490,18 +479,16 @@ def calibrated_normal_variance(A, A_data, V, F, residuals, sigma, *, faces=None,
 
 
 def _shrink(estimate, noise_var):
-    """Positive-part James-Stein shrinkage of each entry toward 0: ``x max(0, 1 - c var / x^2)``.
-
-    ``c = PULL_SHRINK``.
+    """Positive-part James-Stein shrinkage of each entry toward 0: ``x max(0, 1 - var / x^2)``.
 
     Keeps a plug-in estimate where it stands well above its own noise and drops it where it is
     mostly noise (then its square would only add the noise's variance, anti-correlated with the
     error it is meant to describe).
     """
     x2 = estimate * estimate
-    cv = PULL_SHRINK * np.asarray(noise_var, dtype=np.float64)
-    # (x^2 - c v) / x^2 only where positive: never divides by a tiny x^2
-    return estimate * np.divide(x2 - cv, x2, out=np.zeros_like(x2), where=x2 > cv)
+    v = np.asarray(noise_var, dtype=np.float64)
+    # (x^2 - v) / x^2 only where positive: never divides by a tiny x^2
+    return estimate * np.divide(x2 - v, x2, out=np.zeros_like(x2), where=x2 > v)
 
 
 def _as_force(f, n):
@@ -570,9 +557,6 @@ def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVaria
     Ad.data[np.abs(Ad.data) < 1e-13 * np.abs(A.data).max()] = 0.0
     Ad.eliminate_zeros()
     r, faces = _normal_residuals(points, mesh.V, mesh.F)
-    # (``data_rows=(result.measurement.H, result.measurement.Rinv)`` samples from the fit's own
-    # rows instead of factorizing A_d: slower here, ~24 rows per unknown x 32 samples -- measured
-    # 1.9 s against 0.74 s for the factorization on the bunny's 44k-vertex fit.)
     return calibrated_normal_variance(A, Ad, mesh.V, mesh.F, r, sigma, faces=faces, prior_force=force, **options)
 
 
@@ -706,9 +690,8 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
     all frames' points; the variance of the offset ``u`` is projected onto the current normal
     like :meth:`surfkf.fuse.Fuser.normal_variance`.
 
-    The frames are read twice, one at a time (residuals, then the local noise level and, with
-    ``'replay'``, the replay), so memory stays ``O(vertices)`` plus 4 bytes per point (12 while
-    the noise level is estimated).  Where the filter's rows stood for several returns
+    The frames are read once, one at a time (twice with ``'replay'``), keeping 8 bytes per point
+    (residual and triangle) besides ``O(vertices)``.  Where the filter's rows stood for several returns
     (subsampled frames, depth samples weighted by their pixels) the lumped model uses the
     filter's :attr:`~surfkf.fuse.Fuser.noise_information`; the replay attaches every point at
     unit weight (closest points, point-to-plane), so it models point frames below the filter's
@@ -720,7 +703,8 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
         After its frames (sticky memory; the dynamics' relaxation is not replayed).
     frames : re-iterable of (points, sigma)
         The fused frames in order: world-frame ``(m_k, 3)`` points and their nominal sigma
-        (a list, or any object whose ``__iter__`` starts over; not a one-shot iterator).
+        (a list, or any object whose ``__iter__`` starts over; not a one-shot iterator, which
+        the replay could not read again).
     **options
         ``n_samples``, ``rings``, ``rng``, ``discretization``, ``prior_pull`` (see
         :func:`calibrated_normal_variance`), ``clip`` (residuals beyond ``clip`` noise levels
@@ -739,7 +723,8 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
     if fuser.settings.memory != "sticky":
         raise InputError(f"fuser: the calibrated variance replays a sticky filter, got memory {fuser.settings.memory!r}")
     if iter(frames) is frames:
-        raise InputError("frames: expected a re-iterable collection (it is read twice), got a one-shot iterator")
+        raise InputError("frames: expected a re-iterable collection (noise_model='replay' reads it twice), "
+                         "got a one-shot iterator")
     disc_on = options.pop("discretization", True)
     clip = float(options.pop("clip", 5.0))
     pull_mode = options.pop("prior_pull", "shrunk")
@@ -757,35 +742,43 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
         P = as_points(P, f"frames[{k}] points")
         return P, as_sigma(s, P.shape[0])
 
-    # Pass 1: the residuals' noise level (outlier threshold of the replay).
-    zs = []
+    # One pass: every point's normalized residual and triangle, kept per frame (4 + 4 bytes per point).
+    zs, faces = [], []
     for k, (P, s) in enumerate(frames):
         P, s = points_of(k, P, s)
         if P.shape[0]:
-            zs.append((_normal_residuals(P, mesh.V, mesh.F)[0] / s).astype(np.float32))
+            att = mesh.closest_points(P)
+            zs.append((np.linalg.norm(P - att.points, axis=1) / s).astype(np.float32))
+            faces.append(att.face.astype(np.int32))
     if not zs:
         raise InputError("frames: no points in any frame")
-    z = np.concatenate(zs).astype(np.float64)
-    del zs
-    s0 = noise_scale(z, 1.0, 0.0, clip=clip)
-    # Pass 2: the replay's rows, the per-vertex sums of the local noise level, the observed vertices.
+    m = int(sum(zk.size for zk in zs))
+    # The global noise level from an even subsample of at most NOISE_SAMPLE residuals (its own
+    # error ~1/sqrt(2 * NOISE_SAMPLE)): no float64 copy of every residual.
+    step = max(1, -(-m // NOISE_SAMPLE))
+    z_sub = np.concatenate([zk[::step] for zk in zs]).astype(np.float64)
+    s0 = noise_scale(z_sub, 1.0, 0.0, clip=clip)
+    # Outliers (the robust filter gave them no weight) are left out of the local noise level, the
+    # observed vertices and the replay.
     num, cnt, hit = np.zeros(n), np.zeros(n), np.zeros(n, bool)
+    for zk, fk in zip(zs, faces):
+        ok = np.abs(zk) <= clip * s0
+        corners = mesh.F[fk[ok]].ravel()
+        num += np.bincount(corners, weights=np.repeat(zk[ok].astype(np.float64) ** 2, 3), minlength=n)
+        cnt += np.bincount(corners, minlength=n)
+        hit[corners] = True
+    del zs, faces
 
-    def rows():
+    def rows():  # the replay's second pass: point-to-plane rows of the inliers
         for k, (P, s) in enumerate(frames):
             P, s = points_of(k, P, s)
             if P.shape[0] == 0:
                 continue
             att = mesh.closest_points(P)
-            z2 = (np.linalg.norm(P - att.points, axis=1) / s) ** 2
-            ok = z2 <= (clip * s0) ** 2
-            hit[mesh.F[att.face[ok]].ravel()] = True
-            corners = mesh.F[att.face[ok]].ravel()
-            num[:] += np.bincount(corners, weights=np.repeat(z2[ok], 3), minlength=n)
-            cnt[:] += np.bincount(corners, minlength=n)
-            if ok.any() and replay:
-                sub = Attachment(att.face[ok], att.bary[ok], att.points[ok], att.normals[ok])
-                meas = point_to_plane_terms(mesh, P[ok], s[ok], sub, fuser.N)
+            keep = np.linalg.norm(P - att.points, axis=1) <= clip * s0 * s
+            if keep.any():
+                sub = Attachment(att.face[keep], att.bary[keep], att.points[keep], att.normals[keep])
+                meas = point_to_plane_terms(mesh, P[keep], s[keep], sub, fuser.N)
                 yield meas.H, meas.Rinv
 
     fac = None
@@ -793,13 +786,11 @@ def calibrated_fuser_variance(fuser, frames, **options) -> CalibratedVariance:
         var_noise, frac, gamma, post, E = filter_estimator_variance(
             fuser.kf.K_s, rows(), lump=getattr(fuser.kf, "data_information", "rowsum"), _samples=True, **options)
     else:
-        for _ in rows():  # the local noise sums and the observed vertices only
-            pass
         var_noise, frac, gamma, post, E, fac = _lumped_estimator_variance(
-            fuser.kf, getattr(fuser, "noise_information", None), **options)
-    gam = min(gamma, 0.5 * z.size)
-    scale = noise_scale(z, 1.0, gam, clip=clip)
-    s_loc = _local_scale(num, cnt, scale, z.size, gam, fuser.kf.K_s, rings)
+            fuser.kf, fuser.noise_information, **options)
+    gam = min(gamma, 0.5 * m)
+    scale = noise_scale(z_sub, 1.0, gam * z_sub.size / m, clip=clip)
+    s_loc = _local_scale(num, cnt, scale, m, gam, fuser.kf.K_s, rings)
     cos2 = np.einsum("ij,ij->i", mesh.vertex_normals, fuser.N) ** 2
     pull = None
     if pull_mode != "off":  # the sticky prior's force -K_s u at the estimate, through the final information

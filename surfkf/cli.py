@@ -250,9 +250,7 @@ def _cmd_fit(args) -> int:
     props = {}
     calibration = None
     if not (args.posterior_variance or args.no_variance):
-        from .calibration import calibrated_fit_variance
-
-        from .fuse_cli import CALIBRATION_ERRORS
+        from .calibration import CALIBRATION_ERRORS, calibrated_fit_variance
 
         try:
             cal = calibrated_fit_variance(res, P, s)

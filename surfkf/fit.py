@@ -79,8 +79,6 @@ class FitResult:
     settings: dict = field(default_factory=dict)
     converged: bool = False
     system: sp.csr_matrix | None = None
-    #: The final linearized data term (eq. 31); its ``H^T R^-1 H`` is the data part of ``system``.
-    measurement: object = None
 
     def normal_variance(self, method: str = "auto", rng=0) -> np.ndarray:
         """Posterior variance ``(n,)`` of each vertex along its normal: ``diag(A^-1)`` (App. C).
@@ -427,7 +425,6 @@ def fit_surface(
                 data.finish_adapting()
     # The posterior system at the final surface and attachments (the last evaluation above).
     result.system = (Ap + Ad).tocsr()
-    result.measurement = meas
     result.settings["frozen_at"] = frozen_at
     result.settings["smoothing"] = ell
     result.settings["prior_weight"] = lam

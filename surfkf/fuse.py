@@ -298,8 +298,7 @@ class Fuser:
             return {}  # a membrane: the constants (MapSolver's own choice), a third of the setup
         if not self.template.is_closed:
             return dict(coordinates=self.X0)
-        U, sv, _ = np.linalg.svd(self.N, full_matrices=False)
-        return dict(near_null_space=U[:, sv > 1e-3 * sv[0]] * np.sqrt(len(self.N)))
+        return dict(near_null_space=self.N)  # MapSolver takes its rank-revealed span
 
     # -- state --------------------------------------------------------------------------------
     @property

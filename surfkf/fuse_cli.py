@@ -28,9 +28,6 @@ __all__ = ["add_fuse_parser", "add_sample_parser", "frame_points", "run_fuse"]
 CHECKPOINT = "checkpoint.npz"
 PREVIEW_FRAMES = 10
 PREVIEW_POINTS = 200_000
-#: Failures of the calibrated variance that fall back to the posterior (with a warning) instead of
-#: losing the run's output: bad systems (factorization), numerical trouble, memory.
-CALIBRATION_ERRORS = (InputError, ValueError, ArithmeticError, RuntimeError, MemoryError, np.linalg.LinAlgError)
 
 
 def add_fuse_parser(sub, add_model_options) -> None:
@@ -143,13 +140,13 @@ def _fingerprint(seq, settings, args) -> str:
     return h.hexdigest()
 
 
-def _write_surface(path: Path, fuser, variance_method: str) -> None:
+def _write_surface(path: Path, fuser, variance_method: str, variance=None) -> None:
+    """The fuser's surface with ``variance`` (default: its posterior by ``variance_method``, or none)."""
     from .io import write_mesh_ply
 
-    props = None
-    if variance_method != "off":
-        props = {"variance": fuser.normal_variance(method=variance_method)}
-    write_mesh_ply(path, fuser.vertices(), fuser.template.F, props)
+    if variance is None and variance_method != "off":
+        variance = fuser.normal_variance(method=variance_method)
+    write_mesh_ply(path, fuser.vertices(), fuser.template.F, None if variance is None else {"variance": variance})
 
 
 class _WorldFrames:
@@ -168,7 +165,7 @@ class _WorldFrames:
 
 
 def _calibrated_variance(fuser, seq, args, default_sigma):
-    """:func:`surfkf.calibration.calibrated_fuser_variance` over every frame (re-read twice, one at a time)."""
+    """:func:`surfkf.calibration.calibrated_fuser_variance` over every frame (re-read one at a time)."""
     from .calibration import calibrated_fuser_variance
 
     return calibrated_fuser_variance(fuser, _WorldFrames(seq, args.sigma, default_sigma))
@@ -281,8 +278,10 @@ def _run_fuse(args) -> int:
         return 130
     bar.close()
     checkpoint()  # every frame is in: an interrupt during the variance loses nothing (--resume writes it)
-    calibration = None
+    calibration, variance = None, None
     if calibrated:
+        from .calibration import CALIBRATION_ERRORS
+
         try:
             cal = _calibrated_variance(fuser, seq, args, default_sigma)
         except CALIBRATION_ERRORS as e:  # e.g. a system the sparse factorization cannot take
@@ -290,11 +289,8 @@ def _run_fuse(args) -> int:
             calibrated = False
         else:
             calibration = dict(noise_scale=float(cal.noise_scale), data_parameters=float(cal.gamma))
-            from .io import write_mesh_ply
-
-            write_mesh_ply(outdir / "surface.ply", fuser.vertices(), fuser.template.F, {"variance": cal.variance})
-    if not calibrated:
-        _write_surface(outdir / "surface.ply", fuser, args.variance)
+            variance = cal.variance
+    _write_surface(outdir / "surface.ply", fuser, args.variance, variance)
     write_json(outdir / "report.json", dict(
         command="fuse", inputs=[str(x) for x in args.inputs], n_frames=len(seq),
         n_vertices=fuser.template.n_vertices, template=str(args.template), template_kind=template_kind_used,
