@@ -159,14 +159,18 @@ def tsdf_fuse(depths, K, poses, voxel: float, *, trunc_voxels: float = 4.0, dept
     Returns
     -------
     V : (n, 3) float64, F : (m, 3) int64, seconds : float
+        ``seconds``: integration of every frame plus one mesh extraction.  Allocating the volume
+        is not timed: it is a one-off that grows with ``block_count`` (200k blocks: 0.6-1.6 s,
+        more than the integration of 12 frames at 5 mm voxels), as the template surfkf starts from is
+        not (the filter surfkf builds in its first frame is).
     """
     o3d = _o3d()
-    t0 = time.perf_counter()
     dev = o3d.core.Device("CPU:0")
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight"), attr_dtypes=(o3d.core.float32, o3d.core.float32),
         attr_channels=((1), (1)), voxel_size=float(voxel), block_resolution=8,
         block_count=200_000, device=dev)
+    t0 = time.perf_counter()
     intr = o3d.core.Tensor(np.asarray(K, dtype=np.float64))
     for D, T in zip(depths, poses):
         img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(D, dtype=np.float32)))

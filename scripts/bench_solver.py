@@ -217,36 +217,55 @@ def spmv_seconds(A, reps: int = 10) -> tuple[float, float]:
     return wall, cpu
 
 
-def sparse_nbytes(M) -> int:
-    if sp.issparse(M):
-        if M.format in ("csr", "csc", "bsr"):
-            return M.data.nbytes + M.indices.nbytes + M.indptr.nbytes
-        if M.format == "coo":
-            return M.data.nbytes + M.row.nbytes + M.col.nbytes
-        return sparse_nbytes(M.tocsr())
-    if isinstance(M, np.ndarray):
-        return M.nbytes
-    return 0
-
-
 def hierarchy_nbytes(solver: MapSolver) -> int:
-    """Bytes of the arrays a MapSolver hierarchy holds, the caller's fine matrix excluded."""
+    """Bytes of the arrays a MapSolver hierarchy holds, the caller's fine matrix excluded.
+
+    Levels, coarse solver, near-null space, the coarse-operator map of per-scan updates and
+    the V-cycle's float32 copies; memory shared by several of them counts once.
+    """
     if solver.ml is None:
         return 0
+    def key(a):  # the memory, not the array object: views of one buffer count once
+        return a.__array_interface__["data"][0], a.nbytes
+
+    seen = {key(a) for a in _arrays(solver.ml.levels[0].A)}  # the caller's
     total = 0
-    for i, lvl in enumerate(solver.ml.levels):
-        for name, val in vars(lvl).items():
-            if i == 0 and name == "A":
-                continue
-            total += sparse_nbytes(val)
-    cs = solver.ml.coarse_solver
-    for val in vars(cs).values():
-        total += sparse_nbytes(val)
-        for attr in ("L", "U"):  # splu objects
-            total += sparse_nbytes(getattr(val, attr, None)) if hasattr(val, "perm_c") else 0
-    if solver._B is not None:
-        total += solver._B.nbytes
+
+    def add(obj):
+        nonlocal total
+        for a in _arrays(obj):
+            if key(a) not in seen:
+                seen.add(key(a))
+                total += a.nbytes
+
+    for lvl in solver.ml.levels:
+        for val in vars(lvl).values():
+            add(val)
+    for val in vars(solver.ml.coarse_solver).values():
+        add(val)
+        if hasattr(val, "perm_c"):  # splu objects
+            add(val.L)
+            add(val.U)
+    add(solver._B)
+    if solver._galerkin is not None:
+        for val in vars(solver._galerkin).values():
+            add(val)
+    for mats in getattr(solver._cycle, "_levels", ()):
+        for M in mats:
+            add(M)
     return total
+
+
+def _arrays(obj) -> list:
+    if sp.issparse(obj):
+        if obj.format in ("csr", "csc", "bsr"):
+            return [obj.data, obj.indices, obj.indptr]
+        if obj.format == "coo":
+            return [obj.data, obj.row, obj.col]
+        return _arrays(obj.tocsr())
+    if isinstance(obj, np.ndarray):
+        return [obj]
+    return []
 
 
 def _proc_kib(path: str, key: str, default: int) -> int:

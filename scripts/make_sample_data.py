@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import filecmp
+import json
 import sys
 import tempfile
 from pathlib import Path
@@ -98,8 +99,30 @@ def write_deforming(out: Path) -> Path:
                               comment="deforming blob: ground truth per time in ground_truth.json")
 
 
+def _close_json(x, y, rtol: float = 1e-12) -> bool:
+    """Equal JSON values, floats to ``rtol`` (poses are trigonometry: libm may differ in the last bit)."""
+    if isinstance(x, dict) and isinstance(y, dict):
+        return x.keys() == y.keys() and all(_close_json(x[k], y[k], rtol) for k in x)
+    if isinstance(x, list) and isinstance(y, list):
+        return len(x) == len(y) and all(_close_json(u, v, rtol) for u, v in zip(x, y))
+    if isinstance(x, float) or isinstance(y, float):
+        return isinstance(x, (int, float)) and isinstance(y, (int, float)) and abs(x - y) <= rtol * max(abs(x), abs(y), 1.0)
+    return x == y
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if filecmp.cmp(a, b, shallow=False):
+        return True
+    if a.suffix == ".json":
+        try:
+            return _close_json(json.loads(a.read_text()), json.loads(b.read_text()))
+        except ValueError:
+            return False
+    return False
+
+
 def _same_tree(a: Path, b: Path, names) -> list[str]:
-    return [str(n) for n in names if not (a / n).exists() or not filecmp.cmp(a / n, b / n, shallow=False)]
+    return [str(n) for n in names if not (a / n).exists() or not _same_file(a / n, b / n)]
 
 
 def main(argv=None) -> int:

@@ -250,7 +250,7 @@ def point_areas(points, k: int = 10) -> np.ndarray:
 
 
 def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS, margin: int = 6,
-                    screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-5) -> IndicatorField:
+                    screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-5, areas=None) -> IndicatorField:
     """Minimise the module's energy ``E(f)`` for oriented samples.
 
     Parameters
@@ -272,6 +272,9 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     rtol : float
         Relative residual of the multigrid solve (1e-5 moves the field by < 1e-4 of its unit step:
         the level set by far less than the grid spacing; measured 4e-5 against 1e-7).
+    areas : (m,) float64, optional
+        :func:`point_areas` of ``points`` (computed when omitted; a caller that builds several
+        fields from the same points passes them once).
 
     Returns
     -------
@@ -284,10 +287,15 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     if N.shape != P.shape:
         raise InputError(f"normals: expected shape {P.shape}, got {N.shape}")
     ok = np.isfinite(N).all(axis=1) & (np.linalg.norm(N, axis=1) > 0.5)
+    if areas is not None:
+        areas = np.asarray(areas, dtype=np.float64)
+        if areas.shape != (P.shape[0],) or not (np.isfinite(areas).all() and (areas > 0).all()):
+            raise InputError(f"areas: expected {P.shape[0]} positive finite values, got shape {areas.shape}")
+        areas = areas[ok]
     P, N = P[ok], N[ok]
     if P.shape[0] < 16:
         raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
-    a = point_areas(P)
+    a = point_areas(P) if areas is None else areas
     lo, hi = P.min(axis=0), P.max(axis=0)
     if spacing is None:
         h = max(float((hi - lo).max()) / int(cells), 2.0 * float(np.sqrt(np.median(a))))
@@ -373,17 +381,19 @@ def _relax(V, F, field: IndicatorField, iterations: int) -> np.ndarray:
     Adj, deg = _adjacency(F, V.shape[0])
     V = V.copy()
     for it in range(iterations + 1):
-        # Newton steps onto f = iso along the field's gradient.
+        # Two chord-Newton steps onto f = iso along the field's gradient, evaluated once: a
+        # gradient costs six cubic interpolations, a value one; the vertices move less than a
+        # cell, where the gradient's direction hardly changes.
+        gv = field.gradient(V)
+        g2 = np.einsum("ij,ij->i", gv, gv)
+        inv = 1.0 / np.where(g2 > 0, g2, np.inf)
+        cap = field.spacing / np.sqrt(np.maximum(g2, 1e-300))
         for _ in range(2):
-            gv = field.gradient(V)
-            g2 = np.einsum("ij,ij->i", gv, gv)
-            step = (field(V) - field.iso) / np.where(g2 > 0, g2, np.inf)
-            step = np.clip(step, -field.spacing / np.sqrt(np.maximum(g2, 1e-300)), field.spacing / np.sqrt(np.maximum(g2, 1e-300)))
+            step = np.clip((field(V) - field.iso) * inv, -cap, cap)
             V -= step[:, None] * gv
         if it == iterations:
             break
-        n = field.gradient(V)
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        n = gv / np.maximum(np.sqrt(g2)[:, None], 1e-300)
         d = (Adj @ V) / deg[:, None] - V
         d -= np.einsum("ij,ij->i", d, n)[:, None] * n
         V += 0.5 * d
@@ -461,8 +471,16 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
     from .surface import TriMesh
 
     P = as_points(points, allow_empty=False)
+    N = np.asarray(normals, dtype=np.float64)
+    if N.shape != P.shape:
+        raise InputError(f"normals: expected shape {P.shape}, got {N.shape}")
+    ok = np.isfinite(N).all(axis=1) & (np.linalg.norm(N, axis=1) > 0.5)
+    P, N = P[ok], N[ok]
+    if P.shape[0] < 16:
+        raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
     cells = options.pop("cells", DEFAULT_CELLS)
-    field = indicator_field(P, normals, cells=cells, **options)
+    a = point_areas(P)  # once: both fields and the spacing floor below use them
+    field = indicator_field(P, N, cells=cells, areas=a, **options)
     if (edge_length is not None or target_vertices is not None) and "spacing" not in options:
         # A fine mesh may need a finer grid than the default: marching cubes gives about
         # MC_VERTICES_PER_CELL_AREA vertices per h^2 of surface (area from this first field).
@@ -474,9 +492,9 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
         extent = float(np.ptp(P, axis=0).max())
         h = np.sqrt(MC_VERTICES_PER_CELL_AREA * area / max(int(target_vertices), 12))
         # Never finer than twice the point spacing (every cell near the surface must hold samples).
-        h = max(h, extent / MAX_CELLS, 2.0 * float(np.sqrt(np.median(point_areas(P)))))
+        h = max(h, extent / MAX_CELLS, 2.0 * float(np.sqrt(np.median(a))))
         if h < 0.9 * field.spacing:
-            field = indicator_field(P, normals, spacing=float(h), **options)
+            field = indicator_field(P, N, spacing=float(h), areas=a, **options)
     V, F = level_set_mesh(field, target_vertices)
     if smooth:
         V = taubin_smooth(V, F, int(smooth))

@@ -27,6 +27,7 @@ Small systems (and the tests' references) use a sparse direct solve.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,7 @@ __all__ = [
     "MapSolver",
     "VCycle",
     "DiagonalGalerkin",
+    "ProductGalerkin",
     "grid_prolongation",
     "pcg",
     "DirectSolver",
@@ -61,15 +63,37 @@ DIRECT_THRESHOLD = 4000
 #: sparse LU dominated every V-cycle (2.3x slower per scan than with 100, and 2.6x the memory).
 SA_MAX_COARSE = 100
 
+#: Prolongation smoothing of ``method='sa'``: energy minimization (pyamg's CG on the
+#: prolongator's sparsity pattern), the near-null space kept exactly; Jacobi smoothing needs
+#: 46-55 CG iterations on a thin plate where this needs 10-13.  The pattern drops entries below
+#: 0.05 of their row's largest before smoothing (``prefilter``): a sparser P, coarse operators
+#: and hierarchy (thin plate on a 40k icosphere 1011 -> 766 bytes per unknown, 512^2 grid
+#: 790 -> 670), per-scan time equal or lower (512^2 strong 1.04 -> 0.88 s).
+SA_SMOOTH = ("energy", {"prefilter": {"theta": 0.05}})
+
+#: Strength of connection of ``method='sa'``, per level (the last entry repeats): on the finest
+#: level every matrix neighbour counts (theta 0: the stencil is the model's), on the coarser ones
+#: couplings below 0.05 sqrt(|a_ii a_jj|) do not.  Galerkin coarse matrices are dense (60-70
+#: entries per row on a 40k-vertex thin plate), and with theta 0 their aggregates swallow 40
+#: aggregates of the level above, too coarse for the biharmonic's smooth modes:
+#: ``scripts/bench_solver.py``, strongly smoothed thin plate, 45 -> 20 CG iterations per scan
+#: (icosphere 40k) and 33 -> 21 (grid 512^2); moderate smoothing and membranes unchanged (10 and
+#: 6-10); theta 0.2 on the coarse levels breaks it (140 iterations).
+SA_STRENGTH = (("symmetric", {"theta": 0.0}), ("symmetric", {"theta": 0.05}))
+
 #: ``method='geometric'`` coarsens until at most this many nodes remain.
 GEOMETRIC_MAX_COARSE = 1000
 
 #: Coarsest levels up to this size are factored densely (Cholesky) by :class:`VCycle`.
 DENSE_COARSE = 1500
 
-#: :class:`DiagonalGalerkin` is used when its map has at most this many entries (12 bytes each;
-#: about 170 per vertex for a thin plate's 4 near-null vectors); larger problems recompute the
-#: triple product on every update instead.
+#: :class:`DiagonalGalerkin` is used when its map has at most this many entries per unknown
+#: (12 bytes each) and at most ``GALERKIN_MAX_ENTRIES`` in all: membranes (7-12 per unknown);
+#: a thin plate's map (96 per unknown on a 512^2 grid, 170 on a mesh with 4 near-null vectors:
+#: 1.2-2 KB per unknown) is computed on every update instead (:class:`ProductGalerkin`), which
+#: measured the same mean per-frame time on 10k- and 40k-vertex depth fusion (1-2 ms slower
+#: steady frames, 30-300 ms faster first frames).
+GALERKIN_MAX_PER_UNKNOWN = 32
 GALERKIN_MAX_ENTRIES = 20_000_000
 
 #: :func:`pcg` recomputes the residual from ``A`` every this many iterations.
@@ -269,6 +293,43 @@ class DiagonalGalerkin:
         return A1
 
 
+def _with_dtype(M, dtype):
+    """``M`` (csr) with its values in ``dtype``; the index arrays are shared, not copied."""
+    if M.dtype == dtype:
+        return M
+    return sp.csr_matrix((M.data.astype(dtype), M.indices, M.indptr), shape=M.shape, copy=False)
+
+
+class ProductGalerkin:
+    """``P^T (C + diag(x)) P`` from a precomputed ``P^T C P`` and one product ``P^T (x P)``.
+
+    The same operator as :class:`DiagonalGalerkin` for problems whose map would be too large to
+    keep: ``P^T diag(x) P`` takes one sparse product of ``P``'s pattern with itself, a third of
+    the triple product ``R A P`` with the fine matrix (measured 0.12 against 0.33 s on a 512^2
+    thin plate), at the memory of one coarse matrix.
+
+    Parameters
+    ----------
+    C : (n, n) sparse
+    P : (n, n_c) csr
+    R : (n_c, n) csr, optional
+        ``P^T`` where the caller holds it already (not copied).
+    """
+
+    def __init__(self, C, P, R=None):
+        self._P = _sorted_csr(sp.csr_matrix(P))
+        self._R = _sorted_csr(self._P.T.tocsr() if R is None else sp.csr_matrix(R))
+        if self._R.shape != self._P.shape[::-1]:
+            raise InputError(f"R: expected shape {self._P.shape[::-1]}, got {self._R.shape}")
+        self._PtCP = _sorted_csr((self._R @ _as_square_csr(C, "C") @ self._P).tocsr())
+
+    def __call__(self, x) -> sp.csr_matrix:
+        """``P^T (C + diag(x)) P`` as a sorted csr matrix."""
+        x = np.asarray(x, dtype=np.float64)
+        D = self._R @ sp.csr_matrix(self._P.multiply(x[:, None]))
+        return _sorted_csr((self._PtCP + D).tocsr())
+
+
 class VCycle:
     """One multigrid V-cycle as a fixed SPD preconditioner ``z = M r``, without per-call overhead.
 
@@ -283,12 +344,22 @@ class VCycle:
     ----------
     levels : list of pyamg levels
         ``A`` (csr, sorted) on every level, ``R`` and ``P`` (csr) on all but the last.
+    dtype : {float32, float64}
+        Precision of the sweeps and transfers (the coarsest solve is float64).  A V-cycle is a
+        preconditioner, correct to a few digits: in float32 it moves 2/3 of the bytes per
+        matrix entry (4-byte values beside the 4-byte indices) and the CG it preconditions
+        needs the same iterations (measured to rtol 1e-8 on thin plates and membranes,
+        ``docs/solver.md``); the float32 copies share the index arrays.  The input is scaled
+        to unit max-norm first, so float32 cannot overflow or underflow.
     """
 
-    def __init__(self, levels):
+    def __init__(self, levels, dtype=np.float32):
         import scipy.linalg as sla
 
-        self._levels = [(lv.A, lv.R, lv.P) for lv in levels[:-1]]
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise InputError(f"dtype: expected float32 or float64, got {self.dtype}")
+        self._levels = [tuple(_with_dtype(M, self.dtype) for M in (lv.A, lv.R, lv.P)) for lv in levels[:-1]]
         Ac = levels[-1].A
         self._dense = None
         if Ac.shape[0] <= DENSE_COARSE:
@@ -302,24 +373,32 @@ class VCycle:
     def _coarse(self, b):
         import scipy.linalg as sla
 
-        if self._dense is not None:
-            return sla.cho_solve(self._dense, b)
-        return self._lu.solve(b)
+        b = np.asarray(b, dtype=np.float64)
+        x = sla.cho_solve(self._dense, b) if self._dense is not None else self._lu.solve(b)
+        return x.astype(self.dtype, copy=False)
 
-    def __call__(self, b, lvl: int = 0) -> np.ndarray:
+    def __call__(self, b) -> np.ndarray:
+        """``M b`` for ``b : (n,)`` (float64 in, float64 out)."""
+        b = np.asarray(b, dtype=np.float64)
+        scale = float(np.max(np.abs(b))) if b.size else 0.0
+        if not scale > 0.0:  # zero, or NaN passed on for the caller to see
+            return b * 0.0
+        # the compiled sweeps read raw memory: a contiguous copy in the cycle's precision
+        x = self._cycle(np.ascontiguousarray(b / scale, dtype=self.dtype), 0)
+        return x.astype(np.float64) * scale
+
+    def _cycle(self, b, lvl: int) -> np.ndarray:
         from pyamg import amg_core
 
         if lvl == len(self._levels):
             return self._coarse(b)
-        if lvl == 0:  # the compiled sweeps read raw memory: a strided column would be misread
-            b = np.ascontiguousarray(b, dtype=np.float64)
         A, R, P = self._levels[lvl]
         n = A.shape[0]
-        x = np.zeros(n)
+        x = np.zeros(n, dtype=self.dtype)
         gs = amg_core.gauss_seidel
         gs(A.indptr, A.indices, A.data, x, b, 0, n, 1)  # pre-smoothing: symmetric sweep
         gs(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
-        x += P @ self(R @ (b - A @ x), lvl + 1)
+        x += P @ self._cycle(R @ (b - A @ x), lvl + 1)
         gs(A.indptr, A.indices, A.data, x, b, 0, n, 1)  # post-smoothing: symmetric sweep
         gs(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
         return x
@@ -371,9 +450,11 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
         res.append(float(np.linalg.norm(r)))
         if res[-1] <= tol:
             break
-        z = M(r)
+        z_old, z = z, M(r)
         rz_new = float(r @ z)
-        p *= rz_new / rz
+        # Polak-Ribiere beta (flexible CG): equal to rz_new / rz for an exact SPD M, and robust
+        # to the rounding of a float32 V-cycle, which is SPD only to ~1e-7
+        p *= (rz_new - float(r @ z_old)) / rz
         p += z
         rz = rz_new
     return x, res
@@ -413,7 +494,8 @@ class MapSolver:
     fixed : (n, n) sparse, optional
         The part ``C`` of every later matrix that never changes (e.g. a prior stiffness): then
         ``update(A, lumped=x)`` takes the first coarse operator from ``C + diag(x)`` through
-        :class:`DiagonalGalerkin`, one sparse mat-vec instead of a triple product.
+        :class:`DiagonalGalerkin`, one sparse mat-vec instead of a triple product (through
+        :class:`ProductGalerkin` where that map would be large, ``GALERKIN_MAX_PER_UNKNOWN``).
 
     Notes
     -----
@@ -465,8 +547,12 @@ class MapSolver:
             fixed = _as_square_csr(fixed, "fixed")
             if fixed.shape != self.A.shape:
                 raise InputError(f"fixed: expected shape {self.A.shape}, got {fixed.shape}")
-            if DiagonalGalerkin.size(self.ml.levels[0].P) <= GALERKIN_MAX_ENTRIES:
-                self._galerkin = DiagonalGalerkin(fixed, self.ml.levels[0].P)
+            P0 = self.ml.levels[0].P
+            size = DiagonalGalerkin.size(P0)
+            if size <= min(GALERKIN_MAX_PER_UNKNOWN * n, GALERKIN_MAX_ENTRIES):
+                self._galerkin = DiagonalGalerkin(fixed, P0)
+            else:
+                self._galerkin = ProductGalerkin(fixed, P0, self.ml.levels[0].R)
 
     @staticmethod
     def _near_null(n, coordinates, near_null_space):
@@ -518,8 +604,9 @@ class MapSolver:
             self.ml = pyamg.smoothed_aggregation_solver(
                 self.A,
                 B=self._B,
-                smooth="energy",
-                strength=("symmetric", {"theta": 0.0}),
+                # copies: pyamg extends the strength list (and may edit the dicts) in place
+                smooth=copy.deepcopy(SA_SMOOTH),
+                strength=copy.deepcopy(list(SA_STRENGTH)),
                 max_coarse=SA_MAX_COARSE,
                 coarse_solver=COARSE_SOLVER,
             )

@@ -190,7 +190,7 @@ def test_vcycle_is_a_symmetric_positive_definite_preconditioner():
     K, H, d, X, rng = _problem(n=48, order=2)
     A, _ = map_system(K, H, np.ones(H.shape[0]), d)
     ms = MapSolver(A, method="sa", coordinates=X)
-    M = VCycle(ms.ml.levels)
+    M = VCycle(ms.ml.levels, dtype=np.float64)
     n = A.shape[0]
     Y = rng.standard_normal((n, 4))
     MY = np.column_stack([M(y) for y in Y.T])  # strided columns on purpose
@@ -202,6 +202,26 @@ def test_vcycle_is_a_symmetric_positive_definite_preconditioner():
     assert np.linalg.eigvalsh(0.5 * (G + G.T)).min() > 0
     x, res = pcg(A, Y[:, 0], M, rtol=1e-10)
     assert res[-1] <= 1e-10 * np.linalg.norm(Y[:, 0]) and np.linalg.norm(A @ x - Y[:, 0]) <= 1e-9 * np.linalg.norm(Y[:, 0])
+
+
+def test_float32_vcycle_is_the_float64_cycle_to_single_precision_and_converges_as_fast():
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, _ = map_system(K, H, np.ones(H.shape[0]), d)
+    ms = MapSolver(A, method="sa", coordinates=X)
+    M64, M32 = VCycle(ms.ml.levels, dtype=np.float64), VCycle(ms.ml.levels)
+    assert M32.dtype == np.float32  # the default
+    y = rng.standard_normal(A.shape[0])
+    for scale in (1.0, 1e-40, 1e40):  # outside float32's range: scaled to unit max-norm first
+        z64, z32 = M64(scale * y), M32(scale * y)
+        assert z32.dtype == np.float64 and np.isfinite(z32).all()
+        assert np.abs(z32 - z64).max() <= 1e-5 * np.abs(z64).max()
+    assert not M32(np.zeros_like(y)).any()
+    x64, r64 = pcg(A, y, M64, rtol=1e-10)
+    x32, r32 = pcg(A, y, M32, rtol=1e-10)
+    assert r32[-1] <= 1e-10 * np.linalg.norm(y) and np.linalg.norm(A @ x32 - y) <= 1e-9 * np.linalg.norm(y)
+    assert len(r32) <= len(r64) + 1
+    with pytest.raises(InputError, match="dtype"):
+        VCycle(ms.ml.levels, dtype=np.int32)
 
 
 def test_grid_prolongation_interpolates_linear_fields_exactly():
@@ -233,6 +253,30 @@ def test_geometric_multigrid_solves_a_screened_grid_membrane():
     assert np.linalg.norm(x - spd_solve(A, b)) <= 1e-7 * np.linalg.norm(x)
     with pytest.raises(InputError, match="grid_shape"):
         MapSolver(A, method="geometric", grid_shape=(3, 3))
+
+
+def test_product_galerkin_is_the_exact_triple_product_and_serves_large_problems(monkeypatch):
+    import surfkf.solve as solve_mod
+    from surfkf.solve import ProductGalerkin
+
+    K, H, d, X, rng = _problem(order=2)
+    A = (K + sp.diags(rng.uniform(0.1, 2.0, K.shape[0]))).tocsr()
+    P = MapSolver(A, method="sa", coordinates=X).ml.levels[0].P
+    G = ProductGalerkin(K, P)
+    for x in (np.zeros(K.shape[0]), rng.uniform(0.0, 5.0, K.shape[0])):
+        ref = (P.T @ (K + sp.diags(x)) @ P).toarray()
+        got = G(x)
+        assert got.has_sorted_indices and np.abs(got.toarray() - ref).max() <= 1e-12 * np.abs(ref).max()
+    # a map too large for DiagonalGalerkin: MapSolver(fixed=) falls back to the product
+    monkeypatch.setattr(solve_mod, "GALERKIN_MAX_PER_UNKNOWN", 0)
+    s = MapSolver(A, method="sa", coordinates=X, fixed=K)
+    assert isinstance(s._galerkin, ProductGalerkin)
+    x = rng.uniform(0.0, 5.0, K.shape[0])
+    A2 = (K + sp.diags(x)).tocsr()
+    s.update(A2, lumped=x)
+    b = rng.standard_normal(K.shape[0])
+    u, info = s.solve(b)
+    assert info.converged and np.linalg.norm(A2 @ u - b) <= 1e-7 * np.linalg.norm(b)
 
 
 def test_diagonal_galerkin_ignores_stored_zeros_of_p():
