@@ -353,13 +353,27 @@ class VCycle:
         to unit max-norm first, so float32 cannot overflow or underflow.
     """
 
-    def __init__(self, levels, dtype=np.float32):
+    def __init__(self, levels, dtype=np.float32, *, previous: "VCycle | None" = None):
         import scipy.linalg as sla
 
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
             raise InputError(f"dtype: expected float32 or float64, got {self.dtype}")
-        self._levels = [tuple(_with_dtype(M, self.dtype) for M in (lv.A, lv.R, lv.P)) for lv in levels[:-1]]
+        # transfers unchanged since `previous` (an update changes only the A's) keep their copies
+        old = {}
+        if previous is not None and previous.dtype == self.dtype:
+            old = {id(src): (src, cp) for src, cp in previous._sources}
+        self._sources = []
+        self._levels = []
+        for lv in levels[:-1]:
+            mats = [_with_dtype(lv.A, self.dtype)]
+            for M in (lv.R, lv.P):
+                src, cp = old.get(id(M), (None, None))
+                if src is not M:
+                    cp = _with_dtype(M, self.dtype)
+                self._sources.append((M, cp))
+                mats.append(cp)
+            self._levels.append(tuple(mats))
         Ac = levels[-1].A
         self._dense = None
         if Ac.shape[0] <= DENSE_COARSE:
@@ -651,7 +665,7 @@ class MapSolver:
             sm = ("gauss_seidel", {"sweep": "symmetric"})
             change_smoothers(self.ml, sm, sm)
         self.ml.coarse_solver = coarse_grid_solver(COARSE_SOLVER)
-        self._cycle = VCycle(self.ml.levels)
+        self._cycle = VCycle(self.ml.levels, previous=getattr(self, "_cycle", None))
 
     def update(self, A, *, lumped=None) -> None:
         """Replace the matrix, reusing the hierarchy's interpolation.
