@@ -161,8 +161,8 @@ def tsdf_fuse(depths, K, poses, voxel: float, *, trunc_voxels: float = 4.0, dept
     V : (n, 3) float64, F : (m, 3) int64, seconds : float
         ``seconds``: integration of every frame plus one mesh extraction.  Allocating the volume
         is not timed: it is a one-off that grows with ``block_count`` (200k blocks: 0.6-1.6 s,
-        more than the integration of 12 frames at 5 mm voxels), as the template surfkf starts from is
-        not (the filter surfkf builds in its first frame is).
+        more than the integration of 12 frames at 5 mm voxels).  Likewise, building the template
+        surfkf starts from is not timed, but building its filter (in the first frame) is.
     """
     o3d = _o3d()
     dev = o3d.core.Device("CPU:0")

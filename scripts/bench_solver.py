@@ -225,6 +225,7 @@ def hierarchy_nbytes(solver: MapSolver) -> int:
     """
     if solver.ml is None:
         return 0
+
     def key(a):  # the memory, not the array object: views of one buffer count once
         return a.__array_interface__["data"][0], a.nbytes
 
@@ -250,9 +251,16 @@ def hierarchy_nbytes(solver: MapSolver) -> int:
     if solver._galerkin is not None:
         for val in vars(solver._galerkin).values():
             add(val)
-    for mats in getattr(solver._cycle, "_levels", ()):
+    cycle = getattr(solver, "_cycle", None)
+    for mats in getattr(cycle, "_levels", ()):
         for M in mats:
             add(M)
+    if cycle is not None:  # the coarsest level's factor (pyamg's own coarse solver stays unused)
+        if cycle._dense is not None:
+            add(cycle._dense[0])
+        else:
+            add(cycle._lu.L)
+            add(cycle._lu.U)
     return total
 
 

@@ -1,8 +1,12 @@
 #!/usr/bin/env python3
-"""Generate the bundled sample data in meshes/ (deterministic: same bytes on every run).
+"""Generate the bundled sample data in meshes/ (deterministic: the same files on every run).
 
     python scripts/make_sample_data.py            # (re)write meshes/
     python scripts/make_sample_data.py --check    # exit 1 if meshes/ differs from a fresh run
+
+``--check`` compares bytes, except in JSON files, whose numbers may differ in the last bit
+between machines (camera poses are trigonometry, and libm's last bit is not portable): those
+match to a relative 1e-12.
     python scripts/make_sample_data.py --deforming out/deforming   # a larger deforming example
 
 Writes
@@ -105,6 +109,8 @@ def _close_json(x, y, rtol: float = 1e-12) -> bool:
         return x.keys() == y.keys() and all(_close_json(x[k], y[k], rtol) for k in x)
     if isinstance(x, list) and isinstance(y, list):
         return len(x) == len(y) and all(_close_json(u, v, rtol) for u, v in zip(x, y))
+    if isinstance(x, bool) or isinstance(y, bool):
+        return x is y
     if isinstance(x, float) or isinstance(y, float):
         return isinstance(x, (int, float)) and isinstance(y, (int, float)) and abs(x - y) <= rtol * max(abs(x), abs(y), 1.0)
     return x == y

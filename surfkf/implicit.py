@@ -273,8 +273,9 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
         Relative residual of the multigrid solve (1e-5 moves the field by < 1e-4 of its unit step:
         the level set by far less than the grid spacing; measured 4e-5 against 1e-7).
     areas : (m,) float64, optional
-        :func:`point_areas` of ``points`` (computed when omitted; a caller that builds several
-        fields from the same points passes them once).
+        Surface area per point, e.g. :func:`point_areas` (positive; the rows whose normals are
+        dropped are ignored).  Default: :func:`point_areas` of the points with valid normals.  A
+        caller that builds several fields from the same points computes them once.
 
     Returns
     -------
@@ -289,9 +290,11 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     ok = np.isfinite(N).all(axis=1) & (np.linalg.norm(N, axis=1) > 0.5)
     if areas is not None:
         areas = np.asarray(areas, dtype=np.float64)
-        if areas.shape != (P.shape[0],) or not (np.isfinite(areas).all() and (areas > 0).all()):
-            raise InputError(f"areas: expected {P.shape[0]} positive finite values, got shape {areas.shape}")
+        if areas.shape != (P.shape[0],):
+            raise InputError(f"areas: expected shape ({P.shape[0]},), got {areas.shape}")
         areas = areas[ok]
+        if not (np.isfinite(areas).all() and (areas > 0).all()):
+            raise InputError("areas: expected positive finite values where the normals are valid")
     P, N = P[ok], N[ok]
     if P.shape[0] < 16:
         raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
@@ -382,8 +385,8 @@ def _relax(V, F, field: IndicatorField, iterations: int) -> np.ndarray:
     V = V.copy()
     for it in range(iterations + 1):
         # Two chord-Newton steps onto f = iso along the field's gradient, evaluated once: a
-        # gradient costs six cubic interpolations, a value one; the vertices move less than a
-        # cell, where the gradient's direction hardly changes.
+        # gradient costs six cubic interpolations, a value one; each step is capped at a cell,
+        # over which the gradient's direction hardly changes.
         gv = field.gradient(V)
         g2 = np.einsum("ij,ij->i", gv, gv)
         inv = 1.0 / np.where(g2 > 0, g2, np.inf)
@@ -479,7 +482,14 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
     if P.shape[0] < 16:
         raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
     cells = options.pop("cells", DEFAULT_CELLS)
-    a = point_areas(P)  # once: both fields and the spacing floor below use them
+    a = options.pop("areas", None)
+    if a is not None:
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape != ok.shape:
+            raise InputError(f"areas: expected shape {ok.shape}, got {a.shape}")
+        a = a[ok]
+    else:
+        a = point_areas(P)  # once: both fields and the spacing floor below use them
     field = indicator_field(P, N, cells=cells, areas=a, **options)
     if (edge_length is not None or target_vertices is not None) and "spacing" not in options:
         # A fine mesh may need a finer grid than the default: marching cubes gives about

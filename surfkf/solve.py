@@ -293,11 +293,12 @@ class DiagonalGalerkin:
         return A1
 
 
-def _with_dtype(M, dtype):
-    """``M`` (csr) with its values in ``dtype``; the index arrays are shared, not copied."""
-    if M.dtype == dtype:
+def _with_dtype(M, dtype, scale: float = 1.0):
+    """``scale M`` as csr with its values in ``dtype``; a csr input's index arrays are shared."""
+    M = _sorted_csr(M)
+    if M.dtype == dtype and scale == 1.0:
         return M
-    return sp.csr_matrix((M.data.astype(dtype), M.indices, M.indptr), shape=M.shape, copy=False)
+    return sp.csr_matrix(((M.data * scale).astype(dtype), M.indices, M.indptr), shape=M.shape, copy=False)
 
 
 class ProductGalerkin:
@@ -311,7 +312,9 @@ class ProductGalerkin:
     Parameters
     ----------
     C : (n, n) sparse
+        The part of every later matrix that never changes (e.g. a prior stiffness).
     P : (n, n_c) csr
+        Interpolation from the first coarse level.
     R : (n_c, n) csr, optional
         ``P^T`` where the caller holds it already (not copied).
     """
@@ -324,10 +327,13 @@ class ProductGalerkin:
         self._PtCP = _sorted_csr((self._R @ _as_square_csr(C, "C") @ self._P).tocsr())
 
     def __call__(self, x) -> sp.csr_matrix:
-        """``P^T (C + diag(x)) P`` as a sorted csr matrix."""
+        """``P^T (C + diag(x)) P`` for ``x : (n,) float64``, as a sorted ``(n_c, n_c)`` csr matrix."""
         x = np.asarray(x, dtype=np.float64)
-        D = self._R @ sp.csr_matrix(self._P.multiply(x[:, None]))
-        return _sorted_csr((self._PtCP + D).tocsr())
+        P = self._P
+        if x.shape != (P.shape[0],):
+            raise InputError(f"x: expected shape ({P.shape[0]},), got {x.shape}")
+        xP = sp.csr_matrix((P.data * np.repeat(x, np.diff(P.indptr)), P.indices, P.indptr), shape=P.shape)
+        return _sorted_csr((self._PtCP + self._R @ xP).tocsr())
 
 
 class VCycle:
@@ -343,22 +349,39 @@ class VCycle:
     Parameters
     ----------
     levels : list of pyamg levels
-        ``A`` (csr, sorted) on every level, ``R`` and ``P`` (csr) on all but the last.
+        ``A`` on every level, ``R`` and ``P`` on all but the last (csr, or converted to it).
     dtype : {float32, float64}
         Precision of the sweeps and transfers (the coarsest solve is float64).  A V-cycle is a
         preconditioner, correct to a few digits: in float32 it moves 2/3 of the bytes per
         matrix entry (4-byte values beside the 4-byte indices) and the CG it preconditions
         needs the same iterations (measured to rtol 1e-8 on thin plates and membranes,
-        ``docs/solver.md``); the float32 copies share the index arrays.  The input is scaled
-        to unit max-norm first, so float32 cannot overflow or underflow.
+        ``docs/solver.md``); the float32 copies share the index arrays.  The operators are
+        scaled by the power of two nearest ``1 / max|diag A_0|`` and the input to unit
+        max-norm, so a matrix of any magnitude stays inside float32's range; a cycle that
+        still produces non-finite values (a near-singular coarse level) falls back to float64
+        for good.
+    previous : VCycle, optional
+        The cycle this one replaces after :meth:`MapSolver.update`: its float32 copies of the
+        transfers ``R``, ``P`` (unchanged by an update) are reused instead of converted again.
     """
 
     def __init__(self, levels, dtype=np.float32, *, previous: "VCycle | None" = None):
-        import scipy.linalg as sla
-
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
             raise InputError(f"dtype: expected float32 or float64, got {self.dtype}")
+        self._levels_in = levels
+        self._build(previous)
+
+    def _build(self, previous) -> None:
+        import scipy.linalg as sla
+
+        levels = self._levels_in
+        # a power of two: exact, and the cycle of c A is (1/c) times the cycle of A
+        self._c = 1.0
+        if self.dtype == np.float32:
+            d = float(np.max(np.abs(levels[0].A.diagonal()))) if levels[0].A.shape[0] else 0.0
+            if np.isfinite(d) and d > 0.0:
+                self._c = float(2.0 ** -np.round(np.log2(d)))
         # transfers unchanged since `previous` (an update changes only the A's) keep their copies
         old = {}
         if previous is not None and previous.dtype == self.dtype:
@@ -366,7 +389,7 @@ class VCycle:
         self._sources = []
         self._levels = []
         for lv in levels[:-1]:
-            mats = [_with_dtype(lv.A, self.dtype)]
+            mats = [_with_dtype(lv.A, self.dtype, self._c)]
             for M in (lv.R, lv.P):
                 src, cp = old.get(id(M), (None, None))
                 if src is not M:
@@ -374,7 +397,7 @@ class VCycle:
                 self._sources.append((M, cp))
                 mats.append(cp)
             self._levels.append(tuple(mats))
-        Ac = levels[-1].A
+        Ac = levels[-1].A * self._c
         self._dense = None
         if Ac.shape[0] <= DENSE_COARSE:
             try:
@@ -398,8 +421,13 @@ class VCycle:
         if not scale > 0.0:  # zero, or NaN passed on for the caller to see
             return b * 0.0
         # the compiled sweeps read raw memory: a contiguous copy in the cycle's precision
-        x = self._cycle(np.ascontiguousarray(b / scale, dtype=self.dtype), 0)
-        return x.astype(np.float64) * scale
+        with np.errstate(over="ignore", invalid="ignore"):
+            x = self._cycle(np.ascontiguousarray(b / scale, dtype=self.dtype), 0)
+        if self.dtype == np.float32 and not np.isfinite(x).all():
+            self.dtype = np.dtype(np.float64)  # float32 range exceeded: this cycle in float64
+            self._build(None)
+            x = self._cycle(np.ascontiguousarray(b / scale), 0)
+        return x.astype(np.float64) * (scale * self._c)
 
     def _cycle(self, b, lvl: int) -> np.ndarray:
         from pyamg import amg_core
@@ -429,7 +457,9 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
     A : (n, n) sparse SPD
     b : (n,) float64
     M : callable
-        SPD preconditioner, ``M(r) -> (n,)``.
+        SPD preconditioner, ``M(r) -> (n,)``; it may be SPD only to rounding (a float32
+        :class:`VCycle`): the Polak-Ribiere ``beta`` keeps CG converging then.  It may return
+        ``r`` itself (no preconditioning).
     x0 : (n,) float64, optional
         Initial guess.
     rtol : float
@@ -441,19 +471,24 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
     residuals : list of float
         ``|r_k|`` per iteration, the initial one first.
     """
+
+    def precondition(r):
+        z = M(r)
+        return z.copy() if np.shares_memory(z, r) else z  # r is updated in place below
+
     x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
     r = b - A @ x
     tol = rtol * (np.linalg.norm(b) or 1.0)
     res = [float(np.linalg.norm(r))]
     if res[0] <= tol:
         return x, res
-    z = M(r)
+    z = precondition(r)
     p = z.copy()
     rz = float(r @ z)
     for it in range(1, maxiter + 1):
         Ap = A @ p
         pAp = float(p @ Ap)
-        if pAp <= 0.0:  # breakdown (A not positive definite, or converged to rounding)
+        if not pAp > 0.0:  # breakdown (A not positive definite, NaN, or converged to rounding)
             break
         alpha = rz / pAp
         x += alpha * p
@@ -464,7 +499,7 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
         res.append(float(np.linalg.norm(r)))
         if res[-1] <= tol:
             break
-        z_old, z = z, M(r)
+        z_old, z = z, precondition(r)
         rz_new = float(r @ z)
         # Polak-Ribiere beta (flexible CG): equal to rz_new / rz for an exact SPD M, and robust
         # to the rounding of a float32 V-cycle, which is SPD only to ~1e-7
@@ -472,6 +507,49 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
         p += z
         rz = rz_new
     return x, res
+
+
+def _drop_empty_coarse_unknowns(ml) -> None:
+    """Remove interpolation columns without entries, level by level (in place).
+
+    The prolongator's sparsity prefilter can empty a column, or leave it with entries below
+    ``EMPTY_COLUMN`` times P's largest: a coarse unknown that no fine unknown interpolates from,
+    with a (numerically) zero row and column in the coarse operator, which is then singular or
+    nearly so (seen with a membrane given the affine near-null space).  Removing those columns
+    leaves the coarse operator on the other unknowns as it was (up to the dropped tiny entries);
+    a level left without unknowns ends the hierarchy.
+    """
+    levels = ml.levels
+    i = 0
+    while i < len(levels) - 1:
+        P = sp.csr_matrix(levels[i].P)
+        used = np.zeros(P.shape[1], dtype=bool)
+        big = np.abs(P.data) > EMPTY_COLUMN * (np.abs(P.data).max() if P.nnz else 0.0)
+        used[P.indices[big]] = True
+        if used.all():
+            i += 1
+            continue
+        if not used.any():  # nothing to interpolate from: level i is the coarsest
+            del levels[i + 1:]
+            for attr in ("P", "R"):
+                if hasattr(levels[i], attr):
+                    delattr(levels[i], attr)
+            break
+        keep = np.flatnonzero(used)
+        P = P[:, keep].tocsr()
+        levels[i].P, levels[i].R = P, P.T.tocsr()
+        levels[i + 1].A = (levels[i].R @ sp.csr_matrix(levels[i].A) @ P).tocsr()
+        if i + 1 < len(levels) - 1:  # the removed unknowns' rows of the next interpolation
+            levels[i + 1].P = sp.csr_matrix(levels[i + 1].P)[keep, :].tocsr()
+            levels[i + 1].R = levels[i + 1].P.T.tocsr()
+        if hasattr(levels[i + 1], "B"):
+            levels[i + 1].B = np.asarray(levels[i + 1].B)[keep]
+        i += 1
+
+
+#: :func:`_drop_empty_coarse_unknowns` removes interpolation columns whose entries are all at
+#: most this fraction of the interpolation's largest.
+EMPTY_COLUMN = 1e-4
 
 
 class MapSolver:
@@ -624,6 +702,7 @@ class MapSolver:
                 max_coarse=SA_MAX_COARSE,
                 coarse_solver=COARSE_SOLVER,
             )
+            _drop_empty_coarse_unknowns(self.ml)
         self._finish_hierarchy()
 
     def _geometric_hierarchy(self):
@@ -749,8 +828,8 @@ class MapSolver:
             residuals = [r / bn for r in res]
             total_it += max(len(res) - 1, 0)
             rk = float(np.linalg.norm(bk - self.A @ xk) / bn)
-            worst = max(worst, rk)
-            if rk > 10 * tol:
+            worst = rk if np.isnan(rk) else max(worst, rk)
+            if not rk <= 10 * tol:  # NaN is not convergence
                 converged = False
         if not converged and self.strict:
             raise ConvergenceError(

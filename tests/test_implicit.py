@@ -132,6 +132,27 @@ def test_implicit_template_on_a_sphere_scan_and_bad_input():
         indicator_field(P[:5], N[:5])
 
 
+def test_indicator_field_takes_precomputed_areas():
+    rng = np.random.default_rng(4)
+    P, N = _sphere_samples(4000, 0.1, np.zeros(3), rng)
+    N[:7] = 0.0  # rows without a normal are dropped, with their areas
+    ok = np.linalg.norm(N, axis=1) > 0.5
+    ref = indicator_field(P, N, cells=24)
+    a = np.ones(len(P))
+    a[ok] = point_areas(P[ok])
+    got = indicator_field(P, N, cells=24, areas=a)
+    assert np.array_equal(got.values, ref.values) and got.iso == ref.iso
+    a[:7] = -1.0  # ignored: their normals are dropped
+    assert np.array_equal(indicator_field(P, N, cells=24, areas=a).values, ref.values)
+    T = implicit_template(P, N, 3000, cells=24)
+    assert np.array_equal(implicit_template(P, N, 3000, cells=24, areas=a).V, T.V)
+    with pytest.raises(InputError, match="areas"):
+        indicator_field(P, N, areas=a[:-1])
+    a[10] = 0.0
+    with pytest.raises(InputError, match="areas"):
+        indicator_field(P, N, areas=a)
+
+
 def test_prior_smoothing_keeps_planes_and_damps_roughness():
     from surfkf.prior import prior_smoothed
     from surfkf.shapes import grid_patch

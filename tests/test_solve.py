@@ -224,6 +224,70 @@ def test_float32_vcycle_is_the_float64_cycle_to_single_precision_and_converges_a
         VCycle(ms.ml.levels, dtype=np.int32)
 
 
+def test_float32_cycle_solves_systems_of_any_magnitude():
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    ref = spd_solve(A, b)
+    for c in (1e-38, 1e39):  # entries outside float32's range either way
+        Ac = (A * c).tocsr()
+        x, info = MapSolver(Ac, method="sa", coordinates=X, rtol=1e-10).solve(b * c)
+        assert info.converged and np.isfinite(x).all()
+        assert np.linalg.norm(x - ref) <= 1e-7 * np.linalg.norm(ref)
+
+
+def test_no_coarse_unknown_without_interpolation():
+    # a membrane given the affine near-null space: the prolongator's prefilter empties columns,
+    # whose coarse unknowns would have zero rows (a singular coarse level) if kept
+    K, H, d, X, rng = _problem(order=1)
+    A = (K + sp.diags(rng.uniform(0.1, 2.0, K.shape[0]))).tocsr()
+    s = MapSolver(A, method="sa", coordinates=X, rtol=1e-10)
+    for lvl in s.ml.levels:
+        diag = lvl.A.diagonal()
+        assert diag.min() > 1e-12 * diag.max()
+        if hasattr(lvl, "P"):
+            assert (abs(lvl.P).sum(axis=0) > 0).all() and lvl.R.shape == lvl.P.shape[::-1]
+    b = rng.standard_normal(A.shape[0])
+    x, info = s.solve(b)
+    assert info.converged and np.linalg.norm(x - spd_solve(A, b)) <= 1e-7 * np.linalg.norm(x)
+
+
+def test_pcg_with_the_identity_as_preconditioner_is_plain_cg():
+    n = 400
+    A = sp.diags([-np.ones(n - 1), 2.5 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1]).tocsr()
+    b = np.random.default_rng(2).standard_normal(n)
+    x, res = pcg(A, b, lambda r: r, rtol=1e-10)  # M returns its argument: no aliasing damage
+    assert res[-1] <= 1e-10 * np.linalg.norm(b) and len(res) - 1 <= 60
+    assert np.linalg.norm(A @ x - b) <= 1e-9 * np.linalg.norm(b)
+
+
+def test_a_broken_preconditioner_is_reported_not_converged():
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A, method="sa", coordinates=X, strict=False)
+    s._cycle = lambda r: np.full_like(r, np.nan)  # e.g. a cycle whose arithmetic overflowed
+    x, info = s.solve(b)
+    assert not info.converged and np.isfinite(x).all()
+    s.strict = True
+    with pytest.raises(ConvergenceError):
+        s.solve(b)
+
+
+def test_vcycle_reuses_the_transfers_copies_after_an_update():
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, _ = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A, method="sa", coordinates=X, fixed=K)
+    before = s._cycle
+    A2, _ = map_system(K, H, rng.uniform(0.5, 2.0, H.shape[0]), d)
+    s.update(A2)
+    after = s._cycle
+    assert after is not before
+    for (A_b, R_b, P_b), (A_a, R_a, P_a) in zip(before._levels, after._levels):
+        assert R_a is R_b and P_a is P_b  # unchanged transfers: the same float32 copies
+    assert not np.array_equal(before._levels[0][0].data, after._levels[0][0].data)
+    fresh = VCycle(s.ml.levels, dtype=np.float64, previous=after)  # another precision: new copies
+    assert fresh._levels[0][1] is not after._levels[0][1] and fresh._levels[0][1].dtype == np.float64
+
+
 def test_grid_prolongation_interpolates_linear_fields_exactly():
     from surfkf.solve import grid_prolongation
 
@@ -255,8 +319,7 @@ def test_geometric_multigrid_solves_a_screened_grid_membrane():
         MapSolver(A, method="geometric", grid_shape=(3, 3))
 
 
-def test_product_galerkin_is_the_exact_triple_product_and_serves_large_problems(monkeypatch):
-    import surfkf.solve as solve_mod
+def test_product_galerkin_is_the_exact_triple_product_and_serves_thin_plates():
     from surfkf.solve import ProductGalerkin
 
     K, H, d, X, rng = _problem(order=2)
@@ -267,16 +330,21 @@ def test_product_galerkin_is_the_exact_triple_product_and_serves_large_problems(
         ref = (P.T @ (K + sp.diags(x)) @ P).toarray()
         got = G(x)
         assert got.has_sorted_indices and np.abs(got.toarray() - ref).max() <= 1e-12 * np.abs(ref).max()
-    # a map too large for DiagonalGalerkin: MapSolver(fixed=) falls back to the product
-    monkeypatch.setattr(solve_mod, "GALERKIN_MAX_PER_UNKNOWN", 0)
-    s = MapSolver(A, method="sa", coordinates=X, fixed=K)
-    assert isinstance(s._galerkin, ProductGalerkin)
-    x = rng.uniform(0.0, 5.0, K.shape[0])
-    A2 = (K + sp.diags(x)).tocsr()
-    s.update(A2, lumped=x)
-    b = rng.standard_normal(K.shape[0])
-    u, info = s.solve(b)
-    assert info.converged and np.linalg.norm(A2 @ u - b) <= 1e-7 * np.linalg.norm(b)
+    with pytest.raises(InputError, match="x"):
+        G(np.ones(K.shape[0] + 1))
+    # MapSolver(fixed=) keeps DiagonalGalerkin's map for a membrane (a few entries per unknown)
+    # and computes the product for a thin plate, whose map would hold ~100 per unknown
+    for order, kind in ((1, DiagonalGalerkin), (2, ProductGalerkin)):
+        K, H, d, X, rng = _problem(order=order)
+        A = (K + sp.diags(rng.uniform(0.1, 2.0, K.shape[0]))).tocsr()
+        s = MapSolver(A, method="sa", coordinates=X, fixed=K)
+        assert type(s._galerkin) is kind
+        x = rng.uniform(0.0, 5.0, K.shape[0])
+        A2 = (K + sp.diags(x)).tocsr()
+        s.update(A2, lumped=x)
+        b = rng.standard_normal(K.shape[0])
+        u, info = s.solve(b)
+        assert info.converged and np.linalg.norm(A2 @ u - b) <= 1e-7 * np.linalg.norm(b)
 
 
 def test_diagonal_galerkin_ignores_stored_zeros_of_p():
