@@ -306,7 +306,7 @@ class ProductGalerkin:
 
     The same operator as :class:`DiagonalGalerkin` for problems whose map would be too large to
     keep: ``P^T diag(x) P`` takes one sparse product of ``P``'s pattern with itself, a third of
-    the triple product ``R A P`` with the fine matrix (measured 0.12 against 0.33 s on a 512^2
+    the triple product ``R A P`` with the fine matrix (measured 0.07 against 0.17 s on a 512^2
     thin plate), at the memory of one coarse matrix.
 
     Parameters
