@@ -3,11 +3,11 @@
 
     python scripts/make_sample_data.py            # (re)write meshes/
     python scripts/make_sample_data.py --check    # exit 1 if meshes/ differs from a fresh run
+    python scripts/make_sample_data.py --deforming out/deforming   # a larger deforming example
 
 ``--check`` compares bytes, except in JSON files, whose numbers may differ in the last bit
 between machines (camera poses are trigonometry, and libm's last bit is not portable): those
 match to a relative 1e-12.
-    python scripts/make_sample_data.py --deforming out/deforming   # a larger deforming example
 
 Writes
     meshes/objects/blob.ply            the standard blob (shapes.blob(4), seed 0), ground truth

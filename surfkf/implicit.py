@@ -249,6 +249,26 @@ def point_areas(points, k: int = 10) -> np.ndarray:
     return np.clip(a, 0.25 * med, 4.0 * med)
 
 
+def _oriented_samples(points, normals, areas=None):
+    """The points with a valid normal, their normals and areas (:func:`point_areas` if not given)."""
+    P = as_points(points, allow_empty=False)
+    N = np.asarray(normals, dtype=np.float64)
+    if N.shape != P.shape:
+        raise InputError(f"normals: expected shape {P.shape}, got {N.shape}")
+    ok = np.isfinite(N).all(axis=1) & (np.linalg.norm(N, axis=1) > 0.5)
+    if areas is not None:
+        areas = np.asarray(areas, dtype=np.float64)
+        if areas.shape != (P.shape[0],):
+            raise InputError(f"areas: expected shape ({P.shape[0]},), got {areas.shape}")
+        areas = areas[ok]
+        if not (np.isfinite(areas).all() and (areas > 0).all()):
+            raise InputError("areas: expected positive finite values where the normals are valid")
+    P, N = P[ok], N[ok]
+    if P.shape[0] < 16:
+        raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
+    return P, N, point_areas(P) if areas is None else areas
+
+
 def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS, margin: int = 6,
                     screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-5, areas=None) -> IndicatorField:
     """Minimise the module's energy ``E(f)`` for oriented samples.
@@ -283,22 +303,7 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     """
     from .solve import MapSolver
 
-    P = as_points(points, allow_empty=False)
-    N = np.asarray(normals, dtype=np.float64)
-    if N.shape != P.shape:
-        raise InputError(f"normals: expected shape {P.shape}, got {N.shape}")
-    ok = np.isfinite(N).all(axis=1) & (np.linalg.norm(N, axis=1) > 0.5)
-    if areas is not None:
-        areas = np.asarray(areas, dtype=np.float64)
-        if areas.shape != (P.shape[0],):
-            raise InputError(f"areas: expected shape ({P.shape[0]},), got {areas.shape}")
-        areas = areas[ok]
-        if not (np.isfinite(areas).all() and (areas > 0).all()):
-            raise InputError("areas: expected positive finite values where the normals are valid")
-    P, N = P[ok], N[ok]
-    if P.shape[0] < 16:
-        raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
-    a = point_areas(P) if areas is None else areas
+    P, N, a = _oriented_samples(points, normals, areas)
     lo, hi = P.min(axis=0), P.max(axis=0)
     if spacing is None:
         h = max(float((hi - lo).max()) / int(cells), 2.0 * float(np.sqrt(np.median(a))))
@@ -473,23 +478,9 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
     """
     from .surface import TriMesh
 
-    P = as_points(points, allow_empty=False)
-    N = np.asarray(normals, dtype=np.float64)
-    if N.shape != P.shape:
-        raise InputError(f"normals: expected shape {P.shape}, got {N.shape}")
-    ok = np.isfinite(N).all(axis=1) & (np.linalg.norm(N, axis=1) > 0.5)
-    P, N = P[ok], N[ok]
-    if P.shape[0] < 16:
-        raise InputError(f"points: need at least 16 points with normals for an implicit template, got {P.shape[0]}")
+    # once: both fields and the spacing floor below use the valid samples and their areas
+    P, N, a = _oriented_samples(points, normals, options.pop("areas", None))
     cells = options.pop("cells", DEFAULT_CELLS)
-    a = options.pop("areas", None)
-    if a is not None:
-        a = np.asarray(a, dtype=np.float64)
-        if a.shape != ok.shape:
-            raise InputError(f"areas: expected shape {ok.shape}, got {a.shape}")
-        a = a[ok]
-    else:
-        a = point_areas(P)  # once: both fields and the spacing floor below use them
     field = indicator_field(P, N, cells=cells, areas=a, **options)
     if (edge_length is not None or target_vertices is not None) and "spacing" not in options:
         # A fine mesh may need a finer grid than the default: marching cubes gives about

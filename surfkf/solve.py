@@ -78,7 +78,9 @@ SA_SMOOTH = ("energy", {"prefilter": {"theta": 0.05}})
 #: aggregates of the level above, too coarse for the biharmonic's smooth modes:
 #: ``scripts/bench_solver.py``, strongly smoothed thin plate, 45 -> 20 CG iterations per scan
 #: (icosphere 40k) and 33 -> 21 (grid 512^2); moderate smoothing and membranes unchanged (10 and
-#: 6-10); theta 0.2 on the coarse levels breaks it (140 iterations).
+#: 6-10); theta 0.2 on the coarse levels breaks it (140 iterations).  With ``SA_SMOOTH``'s
+#: prefilter on top: 24-25 (icosphere, strong), 19 (grid, strong), 13 (icosphere, moderate),
+#: each at equal or lower time per scan.
 SA_STRENGTH = (("symmetric", {"theta": 0.0}), ("symmetric", {"theta": 0.05}))
 
 #: ``method='geometric'`` coarsens until at most this many nodes remain.
@@ -91,10 +93,16 @@ DENSE_COARSE = 1500
 #: (12 bytes each) and at most ``GALERKIN_MAX_ENTRIES`` in all: membranes (7-12 per unknown);
 #: a thin plate's map (96 per unknown on a 512^2 grid, 170 on a mesh with 4 near-null vectors:
 #: 1.2-2 KB per unknown) is computed on every update instead (:class:`ProductGalerkin`), which
-#: measured the same mean per-frame time on 10k- and 40k-vertex depth fusion (1-2 ms slower
-#: steady frames, 30-300 ms faster first frames).
+#: measured the same mean per-frame time on 10k- and 40k-vertex depth fusion within noise
+#: (median frames 1-4 ms slower at 10k and 8-27 ms at 40k, first frames 25-35 and 140-320 ms
+#: faster: no map to build).
 GALERKIN_MAX_PER_UNKNOWN = 32
 GALERKIN_MAX_ENTRIES = 20_000_000
+
+#: :func:`_drop_empty_coarse_unknowns` removes interpolation columns whose entries are all at
+#: most this fraction of the interpolation's largest.
+EMPTY_COLUMN = 1e-4
+
 
 #: :func:`pcg` recomputes the residual from ``A`` every this many iterations.
 PCG_RECOMPUTE = 8
@@ -545,11 +553,6 @@ def _drop_empty_coarse_unknowns(ml) -> None:
         if hasattr(levels[i + 1], "B"):
             levels[i + 1].B = np.asarray(levels[i + 1].B)[keep]
         i += 1
-
-
-#: :func:`_drop_empty_coarse_unknowns` removes interpolation columns whose entries are all at
-#: most this fraction of the interpolation's largest.
-EMPTY_COLUMN = 1e-4
 
 
 class MapSolver:
