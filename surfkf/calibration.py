@@ -98,6 +98,10 @@ PRIOR_PULL = ("shrunk", "plugin", "off")
 #: 0.65 -> 0.96); the offset itself varies on the object's scale.
 DISCRETIZATION_RINGS = 5
 
+#: Ridges (relative to the mean diagonal) tried in turn to factor a singular data information
+#: ``A_d`` without pivoting (:func:`estimator_variance`).
+DATA_RIDGES = (1e-10, 1e-7, 1e-4)
+
 
 @dataclass
 class CalibratedVariance:
@@ -392,9 +396,18 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
     posterior = np.asarray(posterior, dtype=np.float64)
     # A_d is singular where no data touch; a negligible ridge makes it factorizable.  (Drawing
     # y = H^T R^-1/2 z from a fit's rows instead was slower: ~24 rows per unknown x 32 samples,
-    # 1.9 s against 0.74 s for this factorization on the bunny's 44k-vertex fit.)
-    ridge = 1e-10 * max(float(Ad.diagonal().mean()), 1e-300)
-    Fd = LDLFactor((Ad + sp.diags(np.full(n, ridge))).tocsr())
+    # 1.9 s against 0.74 s for this factorization on the bunny's 44k-vertex fit.)  Without
+    # pivoting, rounding can still turn a pivot that should vanish negative (measured on fits of
+    # 2-3 mm noise: -4e8 against a largest 2e6 at 1e-10); a larger ridge then, whose share of
+    # the samples' covariance stays below 1e-4 of A_d's mean diagonal.
+    scale = max(float(Ad.diagonal().mean()), 1e-300)
+    for k, rel in enumerate(DATA_RIDGES):
+        try:
+            Fd = LDLFactor((Ad + sp.diags(np.full(n, rel * scale))).tocsr())
+            break
+        except InputError:
+            if k == len(DATA_RIDGES) - 1:
+                raise
     Z = rng.standard_normal((n, int(n_samples)))
     Y = np.asarray(Fd.L @ (np.sqrt(Fd.d)[:, None] * Z))[Fd.perm]  # covariance A_d (+ ridge)
     X = (LDLFactor(A) if factor is None else factor).solve(Y)

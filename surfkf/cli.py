@@ -176,7 +176,7 @@ def _log(args, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
-def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
+def _implicit_or_auto_template(kind, clouds, frames, origins, resolution, sigma=None):
     """``auto``/``implicit`` templates for fit: normals oriented per scan (toward its sensor)."""
     import numpy as np
 
@@ -197,7 +197,7 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution):
     P = np.vstack([p for p, _ in scans])
     N = np.vstack(scan_normals(scans))
     keep = ~isolated_points(P)  # stray returns would add blobs to the implicit field
-    _, T, problem = implicit_or_sphere(kind_in, P[keep], N[keep], resolution=resolution)
+    _, T, problem = implicit_or_sphere(kind_in, P[keep], N[keep], resolution=resolution, sigma=sigma)
     if problem:
         print(f"surfkf: warning: the implicit template failed ({problem}); using a sphere", file=sys.stderr)
     return T
@@ -238,7 +238,7 @@ def _cmd_fit(args) -> int:
     template = args.template
     if template in ("auto", "implicit"):
         template = _implicit_or_auto_template(template, clouds, frames, np.array(origins) if origins else None,
-                                              args.resolution)
+                                              args.resolution, float(np.median(s)))
     res = fit_surface(
         P, s, template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
         measurement=args.measurement or "spring", outliers=args.outliers,

@@ -51,8 +51,9 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
         Target vertex count or spacing (:func:`surfkf.templates.make_template`).
     origins : (k, 3) float64, optional
         Sensor positions (steer ``auto`` between closed and open templates).
-    sigma : float
-        Range noise of the pre-fit (metres).
+    sigma : float or (n,) float64
+        Range noise (metres): of the sphere/plane pre-fit, and (its median) the bound on the
+        implicit template's screening springs (:func:`surfkf.implicit.indicator_field`).
     template_smoothing : float
         Smoothing lengths of the low-pass of the implicit and the pre-fitted sphere/plane
         templates (0: none).
@@ -78,7 +79,8 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
         P0, N0 = P0[keep], np.asarray(N0)[keep]
     kind = template_kind(template, P0, origins, N0 is not None)
     if kind == "implicit":
-        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution)
+        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution,
+                                                 sigma=float(np.median(sigma)))
         if problem:
             warnings.append(f"the implicit template failed ({problem}); using a sphere")
     else:

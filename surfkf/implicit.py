@@ -19,11 +19,13 @@ add up to one, so ``f`` is a smoothed indicator of the *outside* (0 inside, 1 ou
 normals point outward (toward the sensors).  Unseen parts (the base of a scanned object) are
 closed smoothly.  The minimiser solves ``(G^T G + beta W^T D_a W + gamma B) f = G^T g + ...``
 (``h G^T G`` is the grid membrane stiffness of :func:`surfkf.grid_energy.membrane_energy_grid`)
-with classical AMG.  The template is the level set ``f = iso`` (iso: the median of ``f`` at the
-data points) extracted by marching cubes (scikit-image, Lewiner's topology-consistent variant)
-on a grid sized for the wanted vertex count, then relaxed tangentially and projected back onto
-the level set so its triangles are well shaped (the cotangent and bi-Laplacian operators of
-:mod:`surfkf.mesh_energy` need that).
+with regular-grid multigrid.  ``beta`` is bounded by the points' noise when it is known
+(:data:`SCREENING_NOISE`): springs stiffer than the data deserve fold the level set.  The
+template is the level set ``f = iso`` (iso: the median of ``f`` at the data points) extracted
+by marching cubes (scikit-image, Lewiner's topology-consistent variant) on a grid sized for the
+wanted vertex count, then relaxed tangentially and projected back onto the level set so its
+triangles are well shaped (the cotangent and bi-Laplacian operators of :mod:`surfkf.mesh_energy`
+need that).
 """
 
 from __future__ import annotations
@@ -45,6 +47,13 @@ TEMPLATE_SMOOTHING = 10
 MC_VERTICES_PER_CELL_AREA = 1.5
 #: Grid cells across the data: by default (shape fidelity), and at most (for fine meshes).
 DEFAULT_CELLS, MAX_CELLS = 80, 128
+
+#: With the data's noise ``sigma`` known, the screening springs are no stiffer than
+#: ``SCREENING_NOISE (h / sigma)^2`` (see :func:`indicator_field`).  Measured on the thin slab of
+#: ``scripts/bench_objects.py`` at 2 mm noise (h 2.1 mm): screening 4 left folds of up to 3.4 mm
+#: at its rims (fit chamfer 0.109 mm, 2-sigma coverage 0.845); in a script 1.0 gave 1.48 mm (0.083 mm,
+#: 0.919), 0.5 gave 1.26 mm (0.086 mm, 0.926).
+SCREENING_NOISE = 1.0
 
 __all__ = ["IndicatorField", "taubin_smooth", "edge_differences", "edge_laplacian", "edge_divergence", "splat_normals",
            "indicator_field", "level_set_mesh", "implicit_template", "point_areas"]
@@ -270,7 +279,8 @@ def _oriented_samples(points, normals, areas=None):
 
 
 def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS, margin: int = 6,
-                    screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-5, areas=None) -> IndicatorField:
+                    screening: float = 4.0, boundary: float = 1e-2, rtol: float = 1e-5, areas=None,
+                    sigma=None) -> IndicatorField:
     """Minimise the module's energy ``E(f)`` for oriented samples.
 
     Parameters
@@ -286,7 +296,7 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     margin : int
         Empty cells around the data's bounding box.
     screening : float
-        ``beta``: weight of the springs holding the level set to the data.
+        ``beta``: weight of the springs holding the level set to the data (at most; see ``sigma``).
     boundary : float
         ``gamma``: weight pulling the grid's outer faces to "outside" (1).
     rtol : float
@@ -296,6 +306,13 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
         Surface area per point, e.g. :func:`point_areas` (positive; the rows whose normals are
         dropped are ignored).  Default: :func:`point_areas` of the points with valid normals.  A
         caller that builds several fields from the same points computes them once.
+    sigma : float, optional
+        Noise of the points (metres).  The springs then weigh at most
+        ``SCREENING_NOISE (h / sigma)^2``: the field steps from 0 to 1 over about one cell, so a
+        level set displaced by ``delta`` changes ``f`` by about ``delta / h``, and a spring of
+        stiffness ``1 / sigma^2`` on the position is one of ``(h / sigma)^2`` on the field.  Where
+        the noise is comparable to the cell, springs at the default weight make the level set
+        follow the noise and fold at tight curvature; with small noise nothing changes.
 
     Returns
     -------
@@ -312,9 +329,12 @@ def indicator_field(points, normals, *, spacing=None, cells: int = DEFAULT_CELLS
     origin = lo - margin * h
     shape = tuple(int(s) for s in np.ceil((hi - lo) / h).astype(int) + 2 * margin + 1)
     n = int(np.prod(shape))
+    beta = as_positive(screening, "screening", allow_zero=True)
+    if sigma is not None:
+        beta = min(beta, SCREENING_NOISE * (h / as_positive(sigma, "sigma")) ** 2)
     g = splat_normals(P, N, a, shape, origin, h)
     W = _trilinear(shape, origin, h, P)
-    wa = screening * a / h**2
+    wa = beta * a / h**2
     # Boundary nodes: the outer faces of the grid.
     idx = np.indices(shape).reshape(3, -1)
     on_b = np.zeros(n, bool)
@@ -474,7 +494,7 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
         (the level set follows the noisy points at the grid scale) would be kept instead of
         averaged away by the data.
     **options
-        Passed to :func:`indicator_field`.
+        Passed to :func:`indicator_field` (e.g. ``sigma``, the points' noise).
     """
     from .surface import TriMesh
 

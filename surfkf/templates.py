@@ -20,7 +20,7 @@ import numpy as np
 from .errors import InputError
 from .shapes import grid_patch, icosphere
 from .surface import TriMesh
-from .validate import as_points
+from .validate import as_points, as_sigma
 
 __all__ = ["make_template", "sphere_template", "plane_template", "implicit_surface_template", "implicit_or_sphere", "template_kind", "icosphere",
            "surrounds"]
@@ -134,7 +134,7 @@ def plane_template(points, resolution=None, margin: float = 0.05) -> TriMesh:
     return TriMesh(V, F)
 
 
-def implicit_surface_template(points, normals, resolution=None) -> TriMesh:
+def implicit_surface_template(points, normals, resolution=None, *, sigma=None) -> TriMesh:
     """The closed level-set template of :mod:`surfkf.implicit` through oriented points.
 
     Parameters
@@ -145,17 +145,28 @@ def implicit_surface_template(points, normals, resolution=None) -> TriMesh:
     resolution : int or float, optional
         Target vertex count (>= 1) or target edge length in metres (< 1); default: the data
         density (:data:`POINTS_PER_VERTEX`).
+    sigma : float or (n,) float64, optional
+        The points' noise (metres; its median is used): bounds the weight of the springs that
+        hold the level set to the points (:func:`surfkf.implicit.indicator_field`).
     """
     from .implicit import implicit_template
 
     P = as_points(points, allow_empty=False)
     target = _target_vertices(P.shape[0], resolution)
+    s = _noise_level(sigma, P.shape[0])
     if target < 0:
-        return implicit_template(P, normals, edge_length=float(resolution))
-    return implicit_template(P, normals, target)
+        return implicit_template(P, normals, edge_length=float(resolution), sigma=s)
+    return implicit_template(P, normals, target, sigma=s)
 
 
-def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=None):
+def _noise_level(sigma, n: int):
+    """One noise level (the median) of a scalar or per-point ``sigma``; ``None`` stays ``None``."""
+    if sigma is None:
+        return None
+    return float(np.median(as_sigma(sigma, n)))
+
+
+def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=None, sigma=None):
     """The implicit template, or -- when ``requested`` is ``'auto'`` -- a sphere if it fails.
 
     The implicit template fails when its level set is not closed (it ran into the grid's border:
@@ -169,7 +180,7 @@ def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=N
     points : (n, 3) float64
     normals : (n, 3) float64
         Oriented outward (toward the sensors).
-    resolution, origins
+    resolution, origins, sigma
         As in :func:`make_template`.
 
     Returns
@@ -187,7 +198,7 @@ def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=N
     from .metrics import is_closed
 
     try:
-        T = implicit_surface_template(points, normals, resolution)
+        T = implicit_surface_template(points, normals, resolution, sigma=sigma)
         problem = None if is_closed(T.F) else "it is not closed"
     except InputError as e:
         if requested != "auto":
@@ -209,11 +220,13 @@ def template_kind(kind, points, origins=None, have_normals: bool = False):
     return kind
 
 
-def make_template(kind, points, *, resolution=None, origins=None, normals=None) -> TriMesh:
+def make_template(kind, points, *, resolution=None, origins=None, normals=None, sigma=None) -> TriMesh:
     """Template by name (``'auto'``, ``'implicit'``, ``'sphere'``, ``'plane'``), a mesh path, or ``(V, F)``.
 
     ``normals : (n, 3) float64`` (oriented toward the sensors) are needed by ``'implicit'``; with
-    ``'auto'`` they select ``'implicit'`` over ``'sphere'`` for all-round data.
+    ``'auto'`` they select ``'implicit'`` over ``'sphere'`` for all-round data.  ``sigma`` (the
+    points' noise, scalar or per point) is used by ``'implicit'``
+    (:func:`implicit_surface_template`).
     """
     if isinstance(kind, TriMesh):
         return kind
@@ -223,7 +236,7 @@ def make_template(kind, points, *, resolution=None, origins=None, normals=None) 
     if kind == "implicit":
         if normals is None:
             raise InputError("template 'implicit' needs normals oriented toward the sensors")
-        return implicit_surface_template(points, normals, resolution)
+        return implicit_surface_template(points, normals, resolution, sigma=sigma)
     if kind == "sphere":
         return sphere_template(points, resolution)
     if kind == "plane":

@@ -103,6 +103,39 @@ def test_estimator_variance_matches_the_dense_sandwich():
     assert gamma == pytest.approx(np.trace(Ai @ Ad.toarray()), rel=0.03)
 
 
+def test_estimator_variance_retries_a_singular_data_factor_with_a_larger_ridge(monkeypatch):
+    # Rounding can make the pivot-free factor of a singular A_d fail at the smallest ridge (fits
+    # of 2-3 mm noise did): the next ridge is tried, and the sandwich is still right.
+    import surfkf.calibration as cal
+    import surfkf.sampling as sampling
+
+    K, Ad = _grid_problem()
+    A = (K + Ad + 1e-9 * sp.identity(K.shape[0])).tocsr()
+    Ai = np.linalg.inv(A.toarray())
+    ref = np.diag(Ai @ Ad.toarray() @ Ai)
+    real, ridges = sampling.LDLFactor, []
+
+    def flaky(M):
+        if M.shape == Ad.shape and abs(M - Ad).max() > 0:  # a ridged A_d
+            ridges.append(float((M - Ad).diagonal().mean()) / Ad.diagonal().mean())
+            if len(ridges) == 1:
+                raise InputError("A: not positive definite (smallest LDL^T pivot -4e8)")
+        return real(M)
+
+    monkeypatch.setattr(sampling, "LDLFactor", flaky)
+    var, *_ = estimator_variance(A, Ad, n_samples=2000, rings=0, rng=1, factor=real(A))
+    np.testing.assert_allclose(ridges, cal.DATA_RIDGES[:2], rtol=1e-6)
+    assert np.mean(np.abs(var / ref - 1)) < 0.05
+    ridges.clear()
+
+    def never(M):
+        raise InputError("A: not positive definite")
+
+    monkeypatch.setattr(sampling, "LDLFactor", never)
+    with pytest.raises(InputError, match="positive definite"):
+        estimator_variance(A, Ad, n_samples=8, rings=0, rng=1, factor=real(A))
+
+
 def test_filter_recursion_matches_its_dense_covariance():
     """Two lumped frames: e_k = M_k^-1 ((K_s + D_{k-1}) e_{k-1} + y_k), slow dense reference."""
     from surfkf.kalman import _lump
