@@ -3,7 +3,7 @@
 
     python scripts/bench_objects.py [--objects torus thinbox peanut blob9] [--views 12 4 3 2]
                                     [--width 320] [--sigma 1] [--outliers 0.05] [--outlier-mode ray]
-                                    [--sigma-model constant] [--out DIR]
+                                    [--sigma-model constant] [--seed 5] [--out DIR]
 
 For every object x number of views it simulates all-round depth scans
 (:func:`surfkf.simulate.static_sequence`: a ring of cameras at +-30 degrees elevation, along-ray
@@ -102,6 +102,7 @@ def main(argv=None) -> int:
                     help="outliers along the rays or uniform in the object's bounding box [ray]")
     ap.add_argument("--sigma-model", choices=("constant", "range", "incidence", "range_incidence"), default="constant",
                     help="noise model of surfkf.simulate.scan_depth: constant, growing with the squared range, with the incidence angle [constant]")
+    ap.add_argument("--seed", type=int, default=5, help="seed of the simulated scans (noise, outliers) [5]")
     ap.add_argument("--out", default=None, help="work folder [a temporary one]")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -112,7 +113,7 @@ def main(argv=None) -> int:
     for name in args.objects:
         for views in args.views:
             for r in run_case(name, views, args.width, args.sigma * 1e-3, args.outliers, base / f"{name}_{views}",
-                              outlier_mode=args.outlier_mode, sigma_model=args.sigma_model):
+                              seed=args.seed, outlier_mode=args.outlier_mode, sigma_model=args.sigma_model):
                 rows.append(r)
                 if r["rc"]:
                     print(f"| {name} | {views} | {r['frames']} | {r['command']} | failed (exit {r['rc']}): "
