@@ -239,10 +239,12 @@ def _cmd_fit(args) -> int:
     if template in ("auto", "implicit"):
         template = _implicit_or_auto_template(template, clouds, frames, np.array(origins) if origins else None,
                                               args.resolution, float(np.median(s)))
+    from .normals import sensor_directions
+
     res = fit_surface(
         P, s, template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
         measurement=args.measurement or "spring", outliers=args.outliers,
-        origins=np.array(origins) if origins else None,
+        origins=np.array(origins) if origins else None, toward=sensor_directions(zip(clouds, frames)),
         max_iterations=args.max_iterations,
         callback=None if args.quiet else (lambda i, m, st: _log(
             args, f"  iteration {i}: residual RMS {st['residual_rms'] * 1e3:.3f} mm, step {st['step_rms'] * 1e3:.3f} mm")),

@@ -51,6 +51,13 @@ ADAPT_RTOL = 1e-3
 #: are dropped (1e-7: far below the float32 precision of the attachments; 3x fewer pairs than
 #: the exhaustive default of :func:`surfkf.slippery.slippery_terms`).
 SLIPPERY_PRUNE_LOG = 16.0
+#: Ray-consistent steps after the closest-point fit when the sensors are known (``toward``; see
+#: fit_surface), and how far along a ray (in mean edge lengths) its crossing is searched.
+RAY_ITERATIONS = 2
+RAY_REACH_EDGES = 3.0
+#: The ray steps are kept only if the last is at most this fraction of the first (a contracting
+#: correction); otherwise the closest-point fit stands.
+RAY_CONTRACTION = 0.5
 
 
 @dataclass
@@ -183,6 +190,18 @@ class _DataModel:
             self.weight = m / sub.size
         self.sub = sub
         self.use_all = False
+        self.toward = None  # (m, 3) directions toward the sensors: attach along the rays
+        self.reach = None
+
+    def attach(self, mesh, P):
+        """Closest points, or (after :meth:`use_rays`) the crossings of the points' sensor rays."""
+        if self.toward is None or not self.use_all:
+            return mesh.closest_points(P)
+        return mesh.ray_points(P, self.toward, self.reach)[0]
+
+    def use_rays(self, toward, reach: float) -> None:
+        """From now on attach every point where its sensor ray crosses the surface."""
+        self.toward, self.reach = toward, float(reach)
 
     def finish_adapting(self) -> None:
         """From now on: every point, and one more estimate of the sensor model, then fixed."""
@@ -208,13 +227,13 @@ class _DataModel:
         if self.outliers == "off":
             if slippery:
                 return self._slippery(mesh, N, P, s, None)
-            att = mesh.closest_points(P)
+            att = self.attach(mesh, P)
             make = spring_terms if self.kind == "spring" else point_to_plane_terms
             meas = make(mesh, P, s, att, N)
             return _scaled(meas, wt), wt * meas.energy(), None
         from .robust import ContaminatedGaussian, estimate_parameters, robust_terms
 
-        att = mesh.closest_points(P)
+        att = self.attach(mesh, P)
         d = P - att.points
         r = np.linalg.norm(d, axis=1) if self.kind == "spring" else np.abs(np.einsum("mj,mj->m", att.normals, d))
         if not self.frozen or self.model is None:
@@ -249,6 +268,13 @@ class _DataModel:
         return meas, st.energy, 1.0 - st.outlier
 
 
+def _with_floor(A) -> sp.csr_matrix:
+    """``A`` plus a negligible diagonal: a vertex no data touch and whose prior row vanishes
+    would make it singular."""
+    A = A.tocsr()
+    return A + sp.diags(np.full(A.shape[0], 1e-12 * (A.diagonal().mean() + 1e-300)))
+
+
 def _scaled(meas, weight: float):
     """The measurement with its stiffnesses multiplied by ``weight``."""
     if weight == 1.0:
@@ -267,6 +293,7 @@ def fit_surface(
     measurement: str = "spring",
     outliers="auto",
     origins=None,
+    toward=None,
     max_iterations: int = 60,
     max_adapt: int = 30,
     tol: float = 1e-6,
@@ -300,6 +327,12 @@ def fit_surface(
         plain Gaussian springs (``'off'``), or a fixed outlier fraction.
     origins : (k, 3) float64, optional
         Sensor positions (used by ``template='auto'``).
+    toward : (m, 3) float64, optional
+        Direction from each point toward the sensor that measured it (e.g.
+        :meth:`surfkf.io.Frame.toward_sensor`; one array per scan with a list of scans).  Then
+        the converged closest-point fit is followed by up to :data:`RAY_ITERATIONS` steps with
+        every point attached where its ray crosses the surface (see Notes); ignored by
+        ``measurement='slippery'``.
     max_iterations : int
     max_adapt : int
         Iterations of the adaptation phase at most (see Notes).
@@ -330,6 +363,16 @@ def fit_surface(
     frozen objective) start with the first majorize-minimize iteration.  The convergence test is
     made on the true energy at the re-attached surface, which then also gives the posterior
     system: no extra evaluation after the last step.
+
+    With ``toward``, Gauss-Newton steps on the ray-consistent residuals follow
+    (:meth:`surfkf.surface.TriMesh.ray_points`: a range sensor errs along its rays; closest
+    points put every convex part ``kappa (e sin theta)^2 / 2`` too far out, 0.1-0.4 mm at 2 mm
+    noise on the benchmark objects), with the frozen sensor model and prior; points whose ray
+    does not cross the surface within :data:`RAY_REACH_EDGES` edges keep their closest point.
+    If the steps do not contract (:data:`RAY_CONTRACTION`), the closest-point fit is kept
+    (``settings['ray_steps'] = 0``).  These steps change the objective, so they are not part of ``energy`` (their statistics are
+    in ``iterations`` with ``phase='ray'``); ``system`` is then the one at the final ray
+    attachments.
     """
     if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2:
         arrays = [as_points(p, f"points[{i}]") for i, p in enumerate(points)]
@@ -343,6 +386,12 @@ def fit_surface(
         s = as_sigma(sigma, P.shape[0])
     if P.shape[0] < 4:
         raise InputError(f"points: a fit needs at least 4 points, got {P.shape[0]}")
+    U = None
+    if toward is not None:
+        U = np.vstack([np.asarray(t, dtype=np.float64).reshape(-1, 3) for t in toward]) \
+            if isinstance(toward, (list, tuple)) else np.asarray(toward, dtype=np.float64)
+        if U.shape != P.shape or not np.isfinite(U).all():
+            raise InputError(f"toward: expected finite directions of shape {P.shape}, got shape {U.shape}")
     if measurement not in ("spring", "point-to-plane", "slippery"):
         raise InputError(f"measurement: expected 'spring', 'point-to-plane' or 'slippery', got {measurement!r}")
     if not (outliers in ("auto", "off") or (isinstance(outliers, float) and 0.0 < outliers < 1.0)):
@@ -390,9 +439,7 @@ def fit_surface(
                 break
         if it == max_iterations:
             break
-        A = (Ap + Ad).tocsr()
-        # A vertex that no data touch and whose prior row vanishes would be singular.
-        A = A + sp.diags(np.full(A.shape[0], 1e-12 * (A.diagonal().mean() + 1e-300)))
+        A = _with_floor(Ap + Ad)
         b = bp + bd
         if solver is None:
             solver = MapSolver(A, order=prior_order(prior), coordinates=mesh.V, rtol=rtol)
@@ -423,6 +470,48 @@ def fit_surface(
             if (it >= WARMUP - 1 and data.annealed and step_rms < 0.1 * edge) or it + 1 >= max_adapt:
                 frozen_at = it + 1
                 data.finish_adapting()
+    if U is not None and measurement != "slippery" and max_iterations > 0:
+        if not data.use_all:
+            data.finish_adapting()
+        data.use_rays(U, RAY_REACH_EDGES * edge)
+        closest = (mesh, Ap, Ad)
+        steps = []
+        for k in range(RAY_ITERATIONS):
+            t0 = time.perf_counter()
+            N = mesh.vertex_normals
+            meas, E_data, inlier = data.terms(mesh, N)
+            Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
+            Ad, bd = meas.normal_equations()
+            A = _with_floor(Ap + Ad)
+            if solver is None:
+                solver = MapSolver(A, order=prior_order(prior), coordinates=mesh.V, rtol=rtol)
+            else:
+                solver.update(A)
+            delta, info = solver.solve(bp + bd, rtol=rtol)
+            mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
+            step_rms = float(np.sqrt(np.mean(delta**2)))
+            steps.append(step_rms)
+            stats = dict(iteration=len(result.iterations), energy=Ep + E_data, residual_rms=float(np.sqrt(np.mean(meas.r**2))),
+                         step_rms=step_rms, solver_iterations=info.iterations, solver_method=info.method, lam=lam,
+                         phase="ray", seconds=time.perf_counter() - t0)
+            result.iterations.append(stats)
+            if callback is not None:
+                callback(stats["iteration"], mesh, stats)
+            if step_rms < 1e-3 * edge:
+                break
+        if len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
+            # Not contracting (measured on 4 views of 64 x 48 pixels with a 642-vertex sphere:
+            # 0.66 then 0.56 mm): the crossings are not a small correction there; keep the
+            # closest-point fit.
+            mesh, Ap, Ad = closest
+            result.settings["ray_steps"] = 0
+        else:
+            # the posterior system at the final surface and ray attachments
+            N = mesh.vertex_normals
+            meas, _, _ = data.terms(mesh, N)
+            Ap, _, _ = offset_prior(K, mesh.V, N, lam)
+            Ad, _ = meas.normal_equations()
+            result.settings["ray_steps"] = len(steps)
     # The posterior system at the final surface and attachments (the last evaluation above).
     result.system = (Ap + Ad).tocsr()
     result.settings["frozen_at"] = frozen_at

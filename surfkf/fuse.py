@@ -332,8 +332,13 @@ class Fuser:
         return var * cos**2
 
     # -- the filter ---------------------------------------------------------------------------
-    def _measure(self, mesh: TriMesh, P, s):
-        att = mesh.closest_points(P)
+    def _measure(self, mesh: TriMesh, P, s, U=None):
+        if U is None:
+            att = mesh.closest_points(P)
+        else:  # along the sensor rays (unbiased for along-ray noise; see TriMesh.ray_points)
+            from .fit import RAY_REACH_EDGES
+
+            att = mesh.ray_points(P, U, RAY_REACH_EDGES * self.edge)[0]
         if self.settings.measurement == "spring":
             meas = spring_terms(mesh, P, s, att, self.N)
         else:
@@ -341,7 +346,7 @@ class Fuser:
         return meas
 
     @_frame
-    def step(self, points, sigma, t: float, *, index: int | None = None) -> FrameStats:
+    def step(self, points, sigma, t: float, *, index: int | None = None, toward=None) -> FrameStats:
         """Predict to time ``t`` and fuse one frame of world-frame points.
 
         Parameters
@@ -352,10 +357,19 @@ class Fuser:
             Range noise per point (metres).
         t : float
             Frame time in seconds (non-decreasing; equal times: no prediction between them).
+        toward : (m, 3) float64, optional
+            Directions from the points toward the sensor: each point is then attached where
+            its ray crosses the surface (:meth:`surfkf.surface.TriMesh.ray_points`), not at its
+            closest point (outward-biased on convex parts under along-ray noise).
         """
         t0 = time.perf_counter()
         P = as_points(points)
         s = as_sigma(sigma, P.shape[0])
+        U = None
+        if toward is not None:
+            U = np.asarray(toward, dtype=np.float64)
+            if U.shape != P.shape or not np.isfinite(U).all():
+                raise InputError(f"toward: expected finite directions of shape {P.shape}, got shape {U.shape}")
         t = self._check_time(t)
         stats = FrameStats(self.frames_done if index is None else int(index), t, int(P.shape[0]))
         if self.kf is None and P.shape[0]:
@@ -372,10 +386,11 @@ class Fuser:
             keep = np.sort(self._rng.choice(P.shape[0], cap, replace=False))
             scale = P.shape[0] / cap
             P, s = P[keep], s[keep]
+            U = None if U is None else U[keep]
         stats.points_used = int(P.shape[0])
 
         def linearize(mesh):
-            return self._measure(mesh, P, s), s, scale, scale  # a kept point: its own noise, `scale` x weight
+            return self._measure(mesh, P, s, U), s, scale, scale  # a kept point: its own noise, `scale` x weight
 
         self._iterated_update(linearize, stats)
         return self._finish(stats, t0)

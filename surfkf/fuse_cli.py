@@ -183,6 +183,7 @@ def _run_fuse(args) -> int:
     from .cli import Progress, _log
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
+    from .normals import sensors_known
     from .surface import TriMesh
 
     settings = _settings_from_args(args)
@@ -254,7 +255,9 @@ def _run_fuse(args) -> int:
                 nd = 0
             else:
                 P, nd = frame_points(fr)
-                st = fuser.step(P, sigma, fr.time, index=i)
+                # along the sensor's rays where the frame says where its sensor was
+                toward = fr.toward_sensor(P) if P.shape[0] and sensors_known([(P, fr)])[0] else None
+                st = fuser.step(P, sigma, fr.time, index=i, toward=toward)
             if nd:
                 dropped_total += nd
                 if not warned:

@@ -12,7 +12,8 @@ import numpy as np
 from .errors import InputError
 from .validate import as_points
 
-__all__ = ["estimate_normals", "orient_toward", "oriented_normals", "scan_normals", "subsample_scans"]
+__all__ = ["estimate_normals", "orient_toward", "oriented_normals", "scan_normals", "sensor_directions",
+           "sensors_known", "subsample_scans"]
 
 
 def estimate_normals(points, k: int = 20) -> np.ndarray:
@@ -102,6 +103,49 @@ def oriented_normals(points, toward=None, *, k: int = 20) -> np.ndarray:
     return N
 
 
+def sensors_known(scans) -> list:
+    """Whether each scan's frame says where its sensor was (a point, not a parallel view).
+
+    Parameters
+    ----------
+    scans : sequence of (points, frame)
+        World-frame points and their :class:`surfkf.io.Frame`.
+
+    Returns
+    -------
+    list of bool
+        False for frames without a sensor position (bare point files, parallel-view ``.conf``
+        scans) and for a position inside the box of the points (points already in world
+        coordinates with an identity pose).  The box spans the 1st to 99th percentiles per axis:
+        gross outliers along the rays reach toward the sensors, and their full bounding box
+        contained 2 of 12 cameras on the benchmark scans.
+    """
+    scans = [(as_points(P), fr) for P, fr in scans]
+    if not scans:
+        return []
+    allP = np.vstack([P for P, _ in scans])
+    lo, hi = np.quantile(allP, [0.01, 0.99], axis=0) if allP.shape[0] else (np.zeros(3), np.zeros(3))
+    out = []
+    for _, fr in scans:
+        o = fr.sensor_position
+        # a sensor position inside the data is no position (points already in world coordinates)
+        out.append(o is not None and not bool(np.all((o >= lo) & (o <= hi))))
+    return out
+
+
+def sensor_directions(scans):
+    """Per-point directions toward the sensors, ``(sum n_i, 3) float64``, or None.
+
+    None unless every scan's sensor position is known (:func:`sensors_known`): a fit attaches
+    points along these rays (:func:`surfkf.fit.fit_surface`'s ``toward``), where a wrong or
+    sign-ambiguous direction (parallel views) would attach them to the wrong surface.
+    """
+    scans = list(scans)
+    if not scans or not all(sensors_known(scans)):
+        return None
+    return np.vstack([fr.toward_sensor(P) for P, fr in scans])
+
+
 def scan_normals(scans, *, k: int = 20) -> list:
     """Outward normals of several scans, each oriented toward the sensor that measured it.
 
@@ -125,12 +169,7 @@ def scan_normals(scans, *, k: int = 20) -> list:
     if not scans:
         return []
     allP = np.vstack([P for P, _ in scans])
-    lo, hi = allP.min(axis=0), allP.max(axis=0)
-    known = []
-    for P, fr in scans:
-        o = fr.sensor_position
-        # a sensor position inside the data is no position (points already in world coordinates)
-        known.append(fr.parallel_view or (o is not None and not bool(np.all((o >= lo) & (o <= hi)))))
+    known = [fr.parallel_view or k for (_, fr), k in zip(scans, sensors_known(scans))]
     if all(known):
         out = [oriented_normals(P, fr.toward_sensor(P), k=k) for P, fr in scans]
         if any(fr.parallel_view for _, fr in scans):

@@ -15,6 +15,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from .errors import InputError
 from .validate import as_faces, as_points, as_vertices
 
 __all__ = ["TriMesh", "Attachment", "barycentric_matrix"]
@@ -198,6 +199,62 @@ class TriMesh:
         tri = self.V[self.F[face]]  # (m, 3, 3)
         pts = np.einsum("mk,mkj->mj", bary, tri)
         return Attachment(face, bary, pts, self.face_normals[face])
+
+    def ray_points(self, P, toward, reach: float) -> tuple[Attachment, np.ndarray]:
+        """Attach points where their sensor rays cross the surface (projective association).
+
+        A range sensor errs along its rays, so the surface point a return measured lies on the
+        return's ray, not (at oblique views of a curved surface) at its closest point: with
+        along-ray noise ``e`` at incidence ``theta`` the closest point is off by ``e sin(theta)``
+        across the surface, and the distance to it exceeds the normal error by about
+        ``kappa (e sin(theta))^2 / 2`` on a convex part (curvature ``kappa``) -- an outward bias
+        of every closest-point fit to noisy range data.  Along the ray the error is ``e`` itself.
+
+        Parameters
+        ----------
+        P : (m, 3) float64
+            Points.
+        toward : (m, 3) float64
+            Direction from each point toward its sensor (normalized here; zero rows: no ray).
+        reach : float
+            The crossing is searched on the ray within ``reach`` (metres) of the point, on both
+            sides; the first crossing seen from the sensor's side is taken.
+
+        Returns
+        -------
+        att : Attachment
+            The crossings; rows without one within ``reach`` keep their closest point.
+        hit : (m,) bool
+            Which rows have a crossing.
+        """
+        import open3d as o3d
+
+        P = as_points(P, "points")
+        U = np.asarray(toward, dtype=np.float64)
+        if U.shape != P.shape or not np.isfinite(U).all():
+            raise InputError(f"toward: expected finite directions of shape {P.shape}, got {U.shape}")
+        reach = float(reach)
+        if not (np.isfinite(reach) and reach > 0):
+            raise InputError(f"reach: expected a positive distance, got {reach!r}")
+        att = self.closest_points(P)
+        if P.shape[0] == 0:
+            return att, np.zeros(0, bool)
+        length = np.linalg.norm(U, axis=1)
+        ok = length > 0
+        U = U / np.where(ok, length, 1.0)[:, None]
+        rays = np.hstack([P + reach * U, -U]).astype(np.float32)
+        res = self._scene.cast_rays(o3d.core.Tensor(rays))
+        t = res["t_hit"].numpy()
+        hit = ok & np.isfinite(t) & (t <= 2.0 * reach)
+        face = att.face.copy()
+        bary = att.bary.copy()
+        face[hit] = res["primitive_ids"].numpy()[hit].astype(np.int64)
+        uv = res["primitive_uvs"].numpy()[hit].astype(np.float64)
+        b = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+        np.clip(b, 0.0, 1.0, out=b)
+        bary[hit] = b / b.sum(axis=1, keepdims=True)
+        pts = np.einsum("mk,mkj->mj", bary, self.V[self.F[face]])
+        return Attachment(face, bary, pts, self.face_normals[face]), hit
 
     def interpolation_matrix(self, att: Attachment) -> sp.csr_matrix:
         """``H : (m, n)`` barycentric interpolation matrix of an attachment (eq. 10)."""

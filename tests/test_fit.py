@@ -135,3 +135,61 @@ def test_adapt_subsample_is_order_and_precision_independent():
     assert np.array_equal(hash_subsample(P[perm], 0.25), keep[perm])
     assert np.array_equal(hash_subsample(P.astype(np.float32), 0.25), keep)
     assert hash_subsample(P, 1.0).all()
+
+
+def _ray_scans(R=0.05, sigma=4e-3, per_view=10000, seed=0):
+    """Along-ray noise on a sphere seen by 6 sensors all round: points, directions toward them."""
+    rng = np.random.default_rng(seed)
+    sensors = 0.4 * np.vstack([np.eye(3), -np.eye(3)])
+    P, U = [], []
+    for o in sensors:
+        d = rng.standard_normal((4 * per_view, 3))
+        x = R * d / np.linalg.norm(d, axis=1, keepdims=True)
+        u = o - x
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        x, u = x[np.einsum("ij,ij->i", x, u) > 0.1 * R][:per_view], u[np.einsum("ij,ij->i", x, u) > 0.1 * R][:per_view]
+        P.append(x - sigma * rng.standard_normal((x.shape[0], 1)) * u)
+        U.append(u)
+    return np.vstack(P), np.vstack(U)
+
+
+def test_ray_attachments_are_unbiased_where_closest_points_are_not():
+    V, F = icosphere(5, 0.05)
+    mesh = TriMesh(V, F)
+    P, U = _ray_scans()
+    cp = mesh.closest_points(P)
+    ra, hit = mesh.ray_points(P, U, 0.03)
+    assert hit.mean() > 0.98
+    # the crossing lies on the point's ray (float32 queries)
+    off = np.linalg.norm(np.cross(P[hit] - ra.points[hit], U[hit]), axis=1)
+    assert off.max() < 1e-5
+    r_cp = np.einsum("ij,ij->i", cp.normals, P - cp.points)
+    r_ray = np.einsum("ij,ij->i", ra.normals, P - ra.points)[hit]
+    # closest points: outward by kappa (e sin theta)^2 / 2 on average
+    sin2 = 1.0 - np.einsum("ij,ij->i", U, cp.normals) ** 2
+    bias = 0.5 * 4e-3**2 * np.mean(sin2) / 0.05
+    assert r_cp.mean() == pytest.approx(bias, rel=0.3)
+    assert abs(r_ray.mean()) < 0.15 * bias
+    with pytest.raises(InputError, match="toward"):
+        mesh.ray_points(P, U[:-1], 0.03)
+    with pytest.raises(InputError, match="reach"):
+        mesh.ray_points(P, U, 0.0)
+
+
+def test_fit_along_sensor_rays_removes_the_curvature_bias():
+    P, U = _ray_scans()
+    T = TriMesh(*icosphere(4, 0.05))
+    plain = fit_surface(P, 4e-3, T)
+    rays = fit_surface(P, 4e-3, T, toward=U)
+    from surfkf.calibration import discretization_offset
+
+    # mean radius error beyond the discretization offset of the linear mesh (about 36 um here)
+    b = discretization_offset(T.V, T.F).mean()
+    r0 = np.linalg.norm(plain.V, axis=1).mean() - 0.05 - b
+    r1 = np.linalg.norm(rays.V, axis=1).mean() - 0.05 - b
+    assert r0 > 0.5 * (0.5 * 4e-3**2 * 0.5 / 0.05)  # kappa e^2 <sin^2 theta> / 2, <sin^2> ~ 1/2: measured 122 um
+    assert abs(r1) < 0.1 * r0  # measured 0.4 um
+    assert rays.settings["ray_steps"] >= 1 and rays.iterations[-1]["phase"] == "ray"
+    assert plain.settings.get("ray_steps") is None
+    with pytest.raises(InputError, match="toward"):
+        fit_surface(P, 4e-3, T, toward=U[:-1])

@@ -64,3 +64,23 @@ def test_scan_normals_with_and_without_known_sensors():
     N = scan_normals([(Ps, bare)])[0]
     assert np.mean(np.einsum("ij,ij->i", N, X) > 0) > 0.99
     assert scan_normals([]) == []
+
+
+def test_sensors_known_ignores_outliers_reaching_toward_the_sensors():
+    from surfkf.normals import sensor_directions, sensors_known
+
+    rng = np.random.default_rng(4)
+    P, X = _sphere(6000, rng)
+    front, back = X[:, 0] > 0.15, X[:, 0] < -0.15
+    o1, o2 = np.array([1.0, 0, 0]), np.array([-1.0, 0, 0])
+    # 0.5 % gross outliers along the first sensor's rays, some of them beyond that sensor
+    Q = P[front]
+    out = Q[:30] + rng.uniform(0.0, 1.5, (30, 1)) * (o1 - Q[:30]) / np.linalg.norm(o1 - Q[:30], axis=1, keepdims=True)
+    scans = [(np.vstack([Q, out]), _frame(o1)), (P[back], _frame(o2))]
+    assert sensors_known(scans) == [True, True]  # the full bounding box would contain sensor 1
+    U = sensor_directions(scans)
+    assert U.shape == (sum(s[0].shape[0] for s in scans), 3)
+    assert np.allclose(U[0], (o1 - scans[0][0][0]) / np.linalg.norm(o1 - scans[0][0][0]))
+    # world-frame points with an identity pose, or a parallel view: no sensor positions, no rays
+    assert sensors_known([(P, _frame([0.0, 0, 0]))]) == [False]
+    assert sensor_directions([(P, _frame([0.0, 0, 0], parallel=True))]) is None

@@ -216,3 +216,26 @@ def test_frame_statistics_report_the_estimated_sensor_model():
     off = Fuser(template, FuseSettings(outliers="off")).step_depth(
         seq.frames[0].scan.depth, seq.frames[0].camera.intrinsics, seq.frames[0].camera.pose, 2e-4, 0.0)
     assert np.isnan(off.noise_scale) and np.isnan(off.outlier_fraction)
+
+
+def test_step_along_sensor_rays_removes_the_curvature_bias_of_closest_points():
+    # along-ray noise on a sphere, one frame per sensor: closest points push the fused surface
+    # out by about kappa (e sin theta)^2 / 2, the rays do not (beyond the linear mesh's offset)
+    from surfkf.calibration import discretization_offset
+    from surfkf.shapes import icosphere
+    from test_fit import _ray_scans
+
+    P, U = _ray_scans()
+    T = TriMesh(*icosphere(4, 0.05))
+    b = discretization_offset(T.V, T.F).mean()
+    bias = {}
+    for rays in (False, True):
+        fu = Fuser(T)
+        for k in range(6):
+            sl = slice(10000 * k, 10000 * (k + 1))
+            fu.step(P[sl], 4e-3, 0.0, toward=U[sl] if rays else None)
+        bias[rays] = np.linalg.norm(fu.vertices(), axis=1).mean() - 0.05 - b
+    assert bias[False] > 4e-5  # measured 1.3e-4
+    assert abs(bias[True]) < 0.2 * bias[False]  # measured 7.7e-6
+    with pytest.raises(InputError, match="toward"):
+        Fuser(T).step(P[:10], 4e-3, 0.0, toward=U[:9])
