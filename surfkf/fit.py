@@ -476,7 +476,7 @@ def fit_surface(
         data.use_rays(U, RAY_REACH_EDGES * edge)
         closest = (mesh, Ap, Ad)
         steps = []
-        for k in range(RAY_ITERATIONS):
+        for _ in range(RAY_ITERATIONS):
             t0 = time.perf_counter()
             N = mesh.vertex_normals
             meas, E_data, inlier = data.terms(mesh, N)
