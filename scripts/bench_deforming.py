@@ -180,8 +180,9 @@ def run_surfkf(data: Data, template, settings, n_samples: int, *, variance: bool
     moving_times = {inst["time"]: k for k, inst in enumerate(data.instants)}
     rows = []
     for fr in data.seq.frames:
-        P, _ = frame_points(fr)
-        fuser.step(P, data.scenario.sigma, fr.time)
+        P, center = frame_points(fr)
+        # as `surfkf fuse` does for frames with a known sensor: attach along the rays
+        fuser.step(P, data.scenario.sigma, fr.time, toward=center - P)
         k = moving_times.get(fr.time)
         if k is None or fr is not data.instants[k]["frames"][-1]:
             continue
