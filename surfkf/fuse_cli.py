@@ -63,9 +63,10 @@ def add_fuse_parser(sub, add_model_options) -> None:
     p.add_argument("--iterations", type=int, default=d.iterations,
                    help=f"maximum linearizations per frame (iterated EKF) [default: {d.iterations}]")
     p.add_argument("--association", choices=("projective", "closest"), default="projective",
-                   help="depth frames: project the surface into the image (projective data association, cost "
-                        "proportional to the surface) or attach back-projected points to their closest surface "
-                        "points [default: projective]")
+                   help="projective: depth frames project the surface into the image (cost proportional to the "
+                        "surface), and points of frames with a known sensor attach where their rays cross the "
+                        "surface; closest: every point (depth frames back-projected) attaches to its closest surface "
+                        "point [default: projective]")
     p.add_argument("--template-smoothing", type=_nonneg_float, default=TEMPLATE_PRIOR_SMOOTHING, metavar="LENGTHS",
                    help="low-pass the implicit (or pre-fitted sphere/plane) template by a thin-plate prior at this many "
                         "smoothing lengths before fusing "
@@ -256,7 +257,9 @@ def _run_fuse(args) -> int:
             else:
                 P, nd = frame_points(fr)
                 # along the sensor's rays where the frame says where its sensor was
-                toward = fr.toward_sensor(P) if P.shape[0] and sensors_known([(P, fr)])[0] else None
+                toward = None
+                if args.association == "projective" and P.shape[0] and sensors_known([(P, fr)])[0]:
+                    toward = fr.toward_sensor(P)
                 st = fuser.step(P, sigma, fr.time, index=i, toward=toward)
             if nd:
                 dropped_total += nd
