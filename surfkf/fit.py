@@ -35,7 +35,7 @@ from .prior import offset_prior, prior_order, prior_stiffness, smoothness_weight
 from .solve import MapSolver
 from .surface import TriMesh
 from .templates import make_template
-from .validate import as_points, as_positive, as_sigma
+from .validate import as_directions, as_points, as_positive, as_sigma
 
 __all__ = ["FitResult", "fit_surface"]
 
@@ -55,6 +55,8 @@ SLIPPERY_PRUNE_LOG = 16.0
 #: fit_surface), and how far along a ray (in mean edge lengths) its crossing is searched.
 RAY_ITERATIONS = 2
 RAY_REACH_EDGES = 3.0
+#: ... or this many noise levels, if more (noise comparable to the edges).
+RAY_REACH_SIGMAS = 4.0
 #: The ray steps are kept only if the last is at most this fraction of the first (a contracting
 #: correction); otherwise the closest-point fit stands.
 RAY_CONTRACTION = 0.5
@@ -330,7 +332,7 @@ def fit_surface(
     toward : (m, 3) float64, optional
         Direction from each point toward the sensor that measured it (e.g.
         :meth:`surfkf.io.Frame.toward_sensor`; one array per scan with a list of scans).  Then
-        the converged closest-point fit is followed by up to :data:`RAY_ITERATIONS` steps with
+        the closest-point iterations are followed by up to :data:`RAY_ITERATIONS` steps with
         every point attached where its ray crosses the surface (see Notes); ignored by
         ``measurement='slippery'``.
     max_iterations : int
@@ -368,7 +370,8 @@ def fit_surface(
     (:meth:`surfkf.surface.TriMesh.ray_points`: a range sensor errs along its rays; closest
     points put every convex part ``kappa (e sin theta)^2 / 2`` too far out, 0.1-0.4 mm at 2 mm
     noise on the benchmark objects), with the frozen sensor model and prior; points whose ray
-    does not cross the surface within :data:`RAY_REACH_EDGES` edges keep their closest point.
+    does not cross the surface within :data:`RAY_REACH_EDGES` edges (or :data:`RAY_REACH_SIGMAS`
+    noise levels) keep their closest point.
     If the steps do not contract (:data:`RAY_CONTRACTION`), the closest-point fit is kept
     (``settings['ray_steps'] = 0``).  These steps change the objective, so they are not part of ``energy`` (their statistics are
     in ``iterations`` with ``phase='ray'``); ``system`` is then the one at the final ray
@@ -386,12 +389,7 @@ def fit_surface(
         s = as_sigma(sigma, P.shape[0])
     if P.shape[0] < 4:
         raise InputError(f"points: a fit needs at least 4 points, got {P.shape[0]}")
-    U = None
-    if toward is not None:
-        U = np.vstack([np.asarray(t, dtype=np.float64).reshape(-1, 3) for t in toward]) \
-            if isinstance(toward, (list, tuple)) else np.asarray(toward, dtype=np.float64)
-        if U.shape != P.shape or not np.isfinite(U).all():
-            raise InputError(f"toward: expected finite directions of shape {P.shape}, got shape {U.shape}")
+    U = None if toward is None else as_directions(toward, P.shape[0])
     if measurement not in ("spring", "point-to-plane", "slippery"):
         raise InputError(f"measurement: expected 'spring', 'point-to-plane' or 'slippery', got {measurement!r}")
     if not (outliers in ("auto", "off") or (isinstance(outliers, float) and 0.0 < outliers < 1.0)):
@@ -471,9 +469,10 @@ def fit_surface(
                 frozen_at = it + 1
                 data.finish_adapting()
     if U is not None and measurement != "slippery" and max_iterations > 0:
-        if not data.use_all:
+        if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed
             data.finish_adapting()
-        data.use_rays(U, RAY_REACH_EDGES * edge)
+        data.frozen = True
+        data.use_rays(U, max(RAY_REACH_EDGES * edge, RAY_REACH_SIGMAS * float(np.median(s))))
         closest = (mesh, Ap, Ad)
         steps = []
         for _ in range(RAY_ITERATIONS):

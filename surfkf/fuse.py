@@ -42,7 +42,7 @@ from .measurements import point_to_plane_terms, spring_terms
 from .projective import SAMPLES_PER_FACE
 from .prior import prior_order, prior_stiffness, smoothness_weight
 from .surface import TriMesh
-from .validate import as_points, as_positive, as_rng, as_sigma
+from .validate import as_directions, as_points, as_positive, as_rng, as_sigma
 
 __all__ = ["FuseSettings", "FrameStats", "Fuser"]
 
@@ -336,9 +336,10 @@ class Fuser:
         if U is None:
             att = mesh.closest_points(P)
         else:  # along the sensor rays (unbiased for along-ray noise; see TriMesh.ray_points)
-            from .fit import RAY_REACH_EDGES
+            from .fit import RAY_REACH_EDGES, RAY_REACH_SIGMAS
 
-            att = mesh.ray_points(P, U, RAY_REACH_EDGES * self.edge)[0]
+            reach = max(RAY_REACH_EDGES * self.edge, RAY_REACH_SIGMAS * float(np.median(s)))
+            att = mesh.ray_points(P, U, reach)[0]
         if self.settings.measurement == "spring":
             meas = spring_terms(mesh, P, s, att, self.N)
         else:
@@ -365,11 +366,7 @@ class Fuser:
         t0 = time.perf_counter()
         P = as_points(points)
         s = as_sigma(sigma, P.shape[0])
-        U = None
-        if toward is not None:
-            U = np.asarray(toward, dtype=np.float64)
-            if U.shape != P.shape or not np.isfinite(U).all():
-                raise InputError(f"toward: expected finite directions of shape {P.shape}, got shape {U.shape}")
+        U = None if toward is None else as_directions(toward, P.shape[0])
         t = self._check_time(t)
         stats = FrameStats(self.frames_done if index is None else int(index), t, int(P.shape[0]))
         if self.kf is None and P.shape[0]:

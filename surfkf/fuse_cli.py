@@ -184,7 +184,6 @@ def _run_fuse(args) -> int:
     from .cli import Progress, _log
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
-    from .normals import sensors_known
     from .surface import TriMesh
 
     settings = _settings_from_args(args)
@@ -244,6 +243,17 @@ def _run_fuse(args) -> int:
     bar = Progress(len(seq), "fusing", quiet=args.quiet)
     last_ckpt = time.perf_counter()
     default_sigma = args.sigma if args.sigma is not None else 0.001
+    # Points attach along their sensor's rays where the frame says where the sensor was: a
+    # position inside the template's (1-99 %) box is none (world-frame points, identity pose).
+    # Decided from the template, so a resumed run decides alike.
+    box = np.quantile(fuser.template.V, [0.01, 0.99], axis=0)
+
+    def ray_directions(fr, P):
+        o = fr.sensor_position
+        if args.association != "projective" or o is None or P.shape[0] == 0:
+            return None
+        return None if bool(np.all((o >= box[0]) & (o <= box[1]))) else fr.toward_sensor(P)
+
     warned = False
     try:
         for i in range(fuser.frames_done, len(seq)):
@@ -256,11 +266,7 @@ def _run_fuse(args) -> int:
                 nd = 0
             else:
                 P, nd = frame_points(fr)
-                # along the sensor's rays where the frame says where its sensor was
-                toward = None
-                if args.association == "projective" and P.shape[0] and sensors_known([(P, fr)])[0]:
-                    toward = fr.toward_sensor(P)
-                st = fuser.step(P, sigma, fr.time, index=i, toward=toward)
+                st = fuser.step(P, sigma, fr.time, index=i, toward=ray_directions(fr, P))
             if nd:
                 dropped_total += nd
                 if not warned:

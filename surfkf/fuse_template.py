@@ -77,6 +77,8 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
     if N0 is not None:
         keep = ~isolated_points(P0)  # stray returns would add blobs to the implicit field
         P0, N0 = P0[keep], np.asarray(N0)[keep]
+        if np.ndim(sigma):
+            sigma = np.asarray(sigma)[keep]
     kind = template_kind(template, P0, origins, N0 is not None)
     if kind == "implicit":
         kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution,

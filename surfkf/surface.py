@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
-from .validate import as_faces, as_points, as_vertices
+from .validate import as_directions, as_faces, as_points, as_vertices
 
 __all__ = ["TriMesh", "Attachment", "barycentric_matrix"]
 
@@ -230,9 +230,7 @@ class TriMesh:
         import open3d as o3d
 
         P = as_points(P, "points")
-        U = np.asarray(toward, dtype=np.float64)
-        if U.shape != P.shape or not np.isfinite(U).all():
-            raise InputError(f"toward: expected finite directions of shape {P.shape}, got {U.shape}")
+        U = as_directions(toward, P.shape[0])
         reach = float(reach)
         if not (np.isfinite(reach) and reach > 0):
             raise InputError(f"reach: expected a positive distance, got {reach!r}")

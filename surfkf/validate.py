@@ -172,6 +172,25 @@ def as_sigma(sigma, n: int, name: str = "sigma") -> np.ndarray:
     return a
 
 
+def as_directions(U, n: int, name: str = "toward") -> np.ndarray:
+    """Per-point directions as a new ``(n, 3)`` float64 array of finite values (any length).
+
+    ``U`` may also be a list of ``(n_i, 3)`` arrays (one per scan), stacked in order.
+    """
+    if isinstance(U, (list, tuple)):
+        parts = [_as_float_array(u, f"{name}[{i}]") for i, u in enumerate(U)]
+        bad = [i for i, u in enumerate(parts) if u.ndim != 2 or u.shape[1] != 3]
+        if bad:
+            raise InputError(f"{name}[{bad[0]}]: expected shape (n_i, 3), got shape {parts[bad[0]].shape}")
+        a = np.vstack(parts) if parts else np.zeros((0, 3))
+    else:
+        a = _as_float_array(U, name)
+    if a.shape != (n, 3) or not np.isfinite(a).all():
+        raise InputError(f"{name}: expected finite directions of shape ({n}, 3), got shape {a.shape}"
+                         + ("" if a.shape != (n, 3) else " with non-finite values"))
+    return a
+
+
 def as_rng(rng) -> np.random.Generator:
     """A ``numpy.random.Generator`` from ``rng : Generator | int | None``.
 

@@ -193,3 +193,21 @@ def test_fit_along_sensor_rays_removes_the_curvature_bias():
     assert plain.settings.get("ray_steps") is None
     with pytest.raises(InputError, match="toward"):
         fit_surface(P, 4e-3, T, toward=U[:-1])
+    with pytest.raises(InputError, match=r"toward\[0\]"):
+        fit_surface([P[:100], P[100:]], 4e-3, T, toward=[U[:100].T, U[100:]])  # a transposed scan
+    with pytest.raises(InputError, match="toward"):
+        fit_surface(P, 4e-3, T, toward="up")
+
+
+def test_ray_steps_that_do_not_contract_leave_the_closest_point_fit(monkeypatch):
+    import surfkf.fit as fit_module
+
+    P, U = _ray_scans(per_view=3000)
+    T = TriMesh(*icosphere(3, 0.05))
+    plain = fit_surface(P, 4e-3, T)
+    monkeypatch.setattr(fit_module, "RAY_CONTRACTION", 0.0)  # no second step is small enough
+    kept = fit_surface(P, 4e-3, T, toward=U)
+    assert kept.settings["ray_steps"] == 0
+    assert any(it["phase"] == "ray" for it in kept.iterations)  # they were tried
+    np.testing.assert_array_equal(kept.V, plain.V)
+    assert abs(kept.system - plain.system).max() == 0.0
