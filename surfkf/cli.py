@@ -119,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("-o", "--output", required=True, metavar="OUT.ply", help="output mesh")
     pf.add_argument("--report", metavar="REPORT.json", default=None, help="also write fit statistics as JSON")
     pf.add_argument("--max-iterations", type=int, default=60)
+    pf.add_argument("--association", choices=("projective", "closest"), default="projective",
+                    help="projective: points of frames whose sensor position is known finish with steps "
+                         "attached where their rays cross the surface (unbiased for along-ray noise); closest: "
+                         "closest points only [default: projective]")
     pf.add_argument("--no-variance", action="store_true", help="skip the per-vertex variance")
     kind = pf.add_mutually_exclusive_group()
     kind.add_argument("--posterior-variance", action="store_true",
@@ -244,7 +248,8 @@ def _cmd_fit(args) -> int:
     res = fit_surface(
         P, s, template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
         measurement=args.measurement or "spring", outliers=args.outliers,
-        origins=np.array(origins) if origins else None, toward=sensor_directions(zip(clouds, frames)),
+        origins=np.array(origins) if origins else None,
+        toward=sensor_directions(zip(clouds, frames)) if args.association == "projective" else None,
         max_iterations=args.max_iterations,
         callback=None if args.quiet else (lambda i, m, st: _log(
             args, f"  iteration {i}: residual RMS {st['residual_rms'] * 1e3:.3f} mm, step {st['step_rms'] * 1e3:.3f} mm")),
@@ -269,7 +274,8 @@ def _cmd_fit(args) -> int:
     if args.report:
         write_json(args.report, dict(
             command="fit", inputs=[str(i) for i in args.inputs], n_points=int(P.shape[0]),
-            n_dropped_nonfinite=int(dropped), settings=res.settings, converged=res.converged,
+            n_dropped_nonfinite=int(dropped), settings=dict(res.settings, association=args.association),
+            converged=res.converged,
             energy=res.energy, iterations=res.iterations, seconds=seconds,
             variance="off" if args.no_variance else ("calibrated" if calibration else "posterior"),
             calibration=calibration,

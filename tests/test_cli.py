@@ -409,3 +409,26 @@ def test_one_sided_scans_fit_and_fuse_on_a_plane_patch(tmp_path):
         z = 0.01 * np.sin(2 * np.pi * md.V[:, 0] / 0.15) * np.cos(2 * np.pi * md.V[:, 1] / 0.2)
         assert np.sqrt(np.mean((md.V[inner, 2] - z[inner]) ** 2)) < 1e-3  # the waves are followed
         assert np.all(md.vertex_properties["variance"] > 0)
+
+
+def test_fit_association_rays_or_closest_points(tmp_path):
+    # posed point frames know their sensors: the fit finishes along the rays unless told not to
+    from surfkf.shapes import blob
+    from surfkf.simulate import Intrinsics, static_sequence, write_sequence
+
+    V, F = blob(3)
+    seq = static_sequence(V, F, n_views=6, sigma=1e-3, intrinsics=Intrinsics.from_fov(64, 48, 40.0), rng=0)
+    man = write_sequence(tmp_path / "data", seq, kind="points", sigma=1e-3)
+    reports = {}
+    for assoc in ("projective", "closest"):
+        rep = tmp_path / f"{assoc}.json"
+        run("fit", man, "-o", tmp_path / f"{assoc}.ply", "--template", "sphere", "--association", assoc,
+            "--no-variance", "--report", rep, "--quiet", check=0)
+        reports[assoc] = json.loads(rep.read_text())
+    assert reports["projective"]["settings"]["association"] == "projective"
+    assert "ray_steps" in reports["projective"]["settings"]
+    assert any(it["phase"] == "ray" for it in reports["projective"]["iterations"])
+    assert "ray_steps" not in reports["closest"]["settings"]
+    assert not any(it["phase"] == "ray" for it in reports["closest"]["iterations"])
+    p = run("fit", man, "-o", tmp_path / "x.ply", "--association", "sideways")
+    assert p.returncode == 2 and "Traceback" not in p.stderr
