@@ -577,7 +577,7 @@ class Fuser:
         else:
             model = ContaminatedGaussian(s, epsilon=float(self.settings.outliers), dim=rows_per_point)
         w = model.responsibilities(rn)
-        factor = model.stiffness(rn) * s**2
+        factor = (w / model.sigma1**2 + (1.0 - w) / model.sigma2**2) * s**2  # model.stiffness(rn), w once
         return np.repeat(factor, rows_per_point), int(np.sum(w < 0.5)), params
 
     # -- checkpoints --------------------------------------------------------------------------

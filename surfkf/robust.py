@@ -357,11 +357,13 @@ def estimate_parameters(
         s2 = s2_fixed
     r2 = r * r
     model = ContaminatedGaussian(s1, s2, eps, dim)
-    ll = [float(model.log_density(r).sum())]
+    # the two log components serve the log-likelihood of this model and the E-step of the next
+    a, b = model._log_components(r2)
+    ll = [float(np.logaddexp(a, b).sum())]
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        w = model.responsibilities(r)
+        w = np.exp(-np.logaddexp(0.0, b - a))  # = model.responsibilities(r)
         sw = float(w.sum())
         if fit_scale and sw > 0:
             scale = float(np.clip(np.sqrt(np.sum(w * r2 / base**2) / (dim * sw)), slo, shi))
@@ -372,7 +374,8 @@ def estimate_parameters(
             lo2, hi2 = s2_bounds(s1)
             s2 = float(np.clip(np.sqrt(np.sum((1.0 - w) * r2) / (dim * (m - sw))), lo2, hi2))
         model = ContaminatedGaussian(s1, s2, eps, dim)
-        ll.append(float(model.log_density(r).sum()))
+        a, b = model._log_components(r2)
+        ll.append(float(np.logaddexp(a, b).sum()))
         if ll[-1] - ll[-2] < tol * m:
             converged = True
             break
