@@ -270,6 +270,12 @@ class _DataModel:
         return meas, st.energy, 1.0 - st.outlier
 
 
+def ray_reach(edge: float, sigma) -> float:
+    """How far along a ray its crossing is searched: :data:`RAY_REACH_EDGES` mean edge lengths,
+    or :data:`RAY_REACH_SIGMAS` noise levels (the median of ``sigma``) if more."""
+    return max(RAY_REACH_EDGES * float(edge), RAY_REACH_SIGMAS * float(np.median(sigma)))
+
+
 def _with_floor(A) -> sp.csr_matrix:
     """``A`` plus a negligible diagonal: a vertex no data touch and whose prior row vanishes
     would make it singular."""
@@ -373,9 +379,9 @@ def fit_surface(
     does not cross the surface within :data:`RAY_REACH_EDGES` edges (or :data:`RAY_REACH_SIGMAS`
     noise levels) keep their closest point.
     If the steps do not contract (:data:`RAY_CONTRACTION`), the closest-point fit is kept
-    (``settings['ray_steps'] = 0``).  These steps change the objective, so they are not part of ``energy`` (their statistics are
-    in ``iterations`` with ``phase='ray'``); ``system`` is then the one at the final ray
-    attachments.
+    (``settings['ray_steps'] = 0``).  These steps change the objective, so they are not part of
+    ``energy`` (their statistics are in ``iterations`` with ``phase='ray'``); ``system`` is then
+    the one at the final ray attachments.
     """
     if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2:
         arrays = [as_points(p, f"points[{i}]") for i, p in enumerate(points)]
@@ -407,6 +413,16 @@ def fit_surface(
         adapt_points=int(data.sub.size),
     ))
     solver = None
+
+    def solve(A, b, tol):
+        """The MAP step: one hierarchy, built at the first system and updated after."""
+        nonlocal solver
+        if solver is None:
+            solver = MapSolver(A, order=prior_order(prior), coordinates=tmpl.V, rtol=rtol)
+        else:
+            solver.update(A)
+        return solver.solve(b, rtol=tol)
+
     edge = tmpl.mean_edge_length
     frozen_at = None
     lam = None
@@ -439,13 +455,9 @@ def fit_surface(
             break
         A = _with_floor(Ap + Ad)
         b = bp + bd
-        if solver is None:
-            solver = MapSolver(A, order=prior_order(prior), coordinates=mesh.V, rtol=rtol)
-        else:
-            solver.update(A)
         # Any CG iterate lowers the quadratic majorizer (CG minimizes it over growing Krylov
         # spaces from 0), so a loose tolerance while adapting costs no monotonicity.
-        delta, info = solver.solve(b, rtol=max(rtol, ADAPT_RTOL) if frozen_at is None else rtol)
+        delta, info = solve(A, b, max(rtol, ADAPT_RTOL) if frozen_at is None else rtol)
         # Majorizer value after the step (exact: the offset energy is quadratic).
         E_new = E - float(b @ delta) + 0.5 * float(delta @ (A @ delta))
         mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
@@ -472,7 +484,7 @@ def fit_surface(
         if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed
             data.finish_adapting()
         data.frozen = True
-        data.use_rays(U, max(RAY_REACH_EDGES * edge, RAY_REACH_SIGMAS * float(np.median(s))))
+        data.use_rays(U, ray_reach(edge, s))
         closest = (mesh, Ap, Ad)
         steps = []
         for _ in range(RAY_ITERATIONS):
@@ -481,18 +493,14 @@ def fit_surface(
             meas, E_data, inlier = data.terms(mesh, N)
             Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
             Ad, bd = meas.normal_equations()
-            A = _with_floor(Ap + Ad)
-            if solver is None:
-                solver = MapSolver(A, order=prior_order(prior), coordinates=mesh.V, rtol=rtol)
-            else:
-                solver.update(A)
-            delta, info = solver.solve(bp + bd, rtol=rtol)
+            delta, info = solve(_with_floor(Ap + Ad), bp + bd, rtol)
             mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
             step_rms = float(np.sqrt(np.mean(delta**2)))
             steps.append(step_rms)
-            stats = dict(iteration=len(result.iterations), energy=Ep + E_data, residual_rms=float(np.sqrt(np.mean(meas.r**2))),
-                         step_rms=step_rms, solver_iterations=info.iterations, solver_method=info.method, lam=lam,
-                         phase="ray", seconds=time.perf_counter() - t0)
+            stats = dict(iteration=len(result.iterations), energy=Ep + E_data,
+                         residual_rms=float(np.sqrt(np.mean(meas.r**2))), step_rms=step_rms,
+                         solver_iterations=info.iterations, solver_method=info.method, lam=lam, phase="ray",
+                         seconds=time.perf_counter() - t0)
             result.iterations.append(stats)
             if callback is not None:
                 callback(stats["iteration"], mesh, stats)

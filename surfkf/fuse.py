@@ -336,10 +336,9 @@ class Fuser:
         if U is None:
             att = mesh.closest_points(P)
         else:  # along the sensor rays (unbiased for along-ray noise; see TriMesh.ray_points)
-            from .fit import RAY_REACH_EDGES, RAY_REACH_SIGMAS
+            from .fit import ray_reach
 
-            reach = max(RAY_REACH_EDGES * self.edge, RAY_REACH_SIGMAS * float(np.median(s)))
-            att = mesh.ray_points(P, U, reach)[0]
+            att = mesh.ray_points(P, U, ray_reach(self.edge, s))[0]
         if self.settings.measurement == "spring":
             meas = spring_terms(mesh, P, s, att, self.N)
         else:
@@ -577,7 +576,7 @@ class Fuser:
         else:
             model = ContaminatedGaussian(s, epsilon=float(self.settings.outliers), dim=rows_per_point)
         w = model.responsibilities(rn)
-        factor = (w / model.sigma1**2 + (1.0 - w) / model.sigma2**2) * s**2  # model.stiffness(rn), w once
+        factor = model.stiffness(rn, responsibilities=w) * s**2
         return np.repeat(factor, rows_per_point), int(np.sum(w < 0.5)), params
 
     # -- checkpoints --------------------------------------------------------------------------

@@ -184,6 +184,7 @@ def _run_fuse(args) -> int:
     from .cli import Progress, _log
     from .fuse import Fuser
     from .io import load_checkpoint, load_sequence, save_checkpoint, write_json
+    from .normals import sensors_known
     from .surface import TriMesh
 
     settings = _settings_from_args(args)
@@ -249,10 +250,9 @@ def _run_fuse(args) -> int:
     box = np.quantile(fuser.template.V, [0.01, 0.99], axis=0)
 
     def ray_directions(fr, P):
-        o = fr.sensor_position
-        if args.association != "projective" or o is None or P.shape[0] == 0:
+        if args.association != "projective" or P.shape[0] == 0 or not sensors_known([(P, fr)], box)[0]:
             return None
-        return None if bool(np.all((o >= box[0]) & (o <= box[1]))) else fr.toward_sensor(P)
+        return fr.toward_sensor(P)
 
     warned = False
     try:

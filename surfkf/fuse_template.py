@@ -81,8 +81,7 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
             sigma = np.asarray(sigma)[keep]
     kind = template_kind(template, P0, origins, N0 is not None)
     if kind == "implicit":
-        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution,
-                                                 sigma=float(np.median(sigma)))
+        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution, sigma=sigma)
         if problem:
             warnings.append(f"the implicit template failed ({problem}); using a sphere")
     else:

@@ -50,9 +50,9 @@ DEFAULT_CELLS, MAX_CELLS = 80, 128
 
 #: With the data's noise ``sigma`` known, the screening springs are no stiffer than
 #: ``SCREENING_NOISE (h / sigma)^2`` (see :func:`indicator_field`).  Measured on the thin slab of
-#: ``scripts/bench_objects.py`` at 2 mm noise (h 2.1 mm): screening 4 left folds of up to 3.4 mm
-#: at its rims (fit chamfer 0.109 mm, 2-sigma coverage 0.845); in a script 1.0 gave 1.48 mm (0.083 mm,
-#: 0.919), 0.5 gave 1.26 mm (0.086 mm, 0.926).
+#: ``scripts/bench_objects.py`` at 2 mm noise (h 2.2 mm): screening 4 left folds of up to 3.4 mm
+#: at its rims (fit chamfer 0.109 mm, 2-sigma coverage 0.845); in a script 1.0 gave 1.48 mm
+#: (0.083 mm, 0.919), 0.5 gave 1.26 mm (0.086 mm, 0.926).
 SCREENING_NOISE = 1.0
 
 __all__ = ["IndicatorField", "taubin_smooth", "edge_differences", "edge_laplacian", "edge_divergence", "splat_normals",

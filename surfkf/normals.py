@@ -103,13 +103,16 @@ def oriented_normals(points, toward=None, *, k: int = 20) -> np.ndarray:
     return N
 
 
-def sensors_known(scans) -> list:
+def sensors_known(scans, box=None) -> list:
     """Whether each scan's frame says where its sensor was (a point, not a parallel view).
 
     Parameters
     ----------
     scans : sequence of (points, frame)
         World-frame points and their :class:`surfkf.io.Frame`.
+    box : (2, 3) float64, optional
+        Lower and upper corners of the object's box (default: the points' 1-99 % box); e.g.
+        a template's, so that frames judged one at a time are judged alike.
 
     Returns
     -------
@@ -124,7 +127,10 @@ def sensors_known(scans) -> list:
     if not scans:
         return []
     allP = np.vstack([P for P, _ in scans])
-    lo, hi = np.quantile(allP, [0.01, 0.99], axis=0) if allP.shape[0] else (np.zeros(3), np.zeros(3))
+    if box is not None:
+        lo, hi = np.asarray(box, dtype=np.float64)
+    else:
+        lo, hi = np.quantile(allP, [0.01, 0.99], axis=0) if allP.shape[0] else (np.zeros(3), np.zeros(3))
     out = []
     for _, fr in scans:
         o = fr.sensor_position

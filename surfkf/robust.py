@@ -93,6 +93,11 @@ def _log_phi(r2: np.ndarray, s: np.ndarray, dim: int) -> np.ndarray:
     return -0.5 * r2 / (s * s) - dim * np.log(s) - 0.5 * dim * _LOG2PI
 
 
+def _inlier_posterior(a, b) -> np.ndarray:
+    """``1 / (1 + exp(b - a))`` from the log components ``a`` (inlier), ``b`` (outlier), without overflow."""
+    return np.exp(-np.logaddexp(0.0, b - a))
+
+
 @dataclass(frozen=True, eq=False)
 class ContaminatedGaussian:
     """The contaminated-Gaussian sensor model of eq. (35).
@@ -167,13 +172,14 @@ class ContaminatedGaussian:
 
     def responsibilities(self, r) -> np.ndarray:
         """Inlier posterior ``w = P(inlier | r)`` (the E-step)."""
-        a, b = self._log_components(self._r2(r))
-        # 1 / (1 + exp(b - a)), computed without overflow.
-        return np.exp(-np.logaddexp(0.0, b - a))
+        return _inlier_posterior(*self._log_components(self._r2(r)))
 
-    def stiffness(self, r) -> np.ndarray:
-        """EM / IRLS spring stiffness ``w / sigma1^2 + (1 - w) / sigma2^2``."""
-        w = self.responsibilities(r)
+    def stiffness(self, r, responsibilities=None) -> np.ndarray:
+        """EM / IRLS spring stiffness ``w / sigma1^2 + (1 - w) / sigma2^2``.
+
+        ``responsibilities``: ``w`` if already computed for these ``r``.
+        """
+        w = self.responsibilities(r) if responsibilities is None else responsibilities
         return w / self.sigma1**2 + (1.0 - w) / self.sigma2**2
 
     def majorizer(self, r0) -> tuple[np.ndarray, np.ndarray]:
@@ -363,7 +369,7 @@ def estimate_parameters(
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        w = np.exp(-np.logaddexp(0.0, b - a))  # = model.responsibilities(r)
+        w = _inlier_posterior(a, b)  # = model.responsibilities(r)
         sw = float(w.sum())
         if fit_scale and sw > 0:
             scale = float(np.clip(np.sqrt(np.sum(w * r2 / base**2) / (dim * sw)), slo, shi))

@@ -234,9 +234,8 @@ class TriMesh:
         reach = float(reach)
         if not (np.isfinite(reach) and reach > 0):
             raise InputError(f"reach: expected a positive distance, got {reach!r}")
-        att = self.closest_points(P)
         if P.shape[0] == 0:
-            return att, np.zeros(0, bool)
+            return self.closest_points(P), np.zeros(0, bool)
         length = np.linalg.norm(U, axis=1)
         ok = length > 0
         U = U / np.where(ok, length, 1.0)[:, None]
@@ -244,13 +243,16 @@ class TriMesh:
         res = self._scene.cast_rays(o3d.core.Tensor(rays))
         t = res["t_hit"].numpy()
         hit = ok & np.isfinite(t) & (t <= 2.0 * reach)
-        face = att.face.copy()
-        bary = att.bary.copy()
+        face = np.zeros(P.shape[0], np.int64)
+        bary = np.zeros((P.shape[0], 3))
         face[hit] = res["primitive_ids"].numpy()[hit].astype(np.int64)
         uv = res["primitive_uvs"].numpy()[hit].astype(np.float64)
         b = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
         np.clip(b, 0.0, 1.0, out=b)
         bary[hit] = b / b.sum(axis=1, keepdims=True)
+        if not hit.all():  # the rest: closest points (queried for them only)
+            miss = self.closest_points(P[~hit])
+            face[~hit], bary[~hit] = miss.face, miss.bary
         pts = np.einsum("mk,mkj->mj", bary, self.V[self.F[face]])
         return Attachment(face, bary, pts, self.face_normals[face]), hit
 
