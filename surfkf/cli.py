@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from .errors import InputError, Interrupted, SurfkfError
+from .threads import single_blas_thread
 
 __all__ = ["main", "build_parser"]
 
@@ -339,7 +340,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     debug = os.environ.get("SURFKF_DEBUG") == "1"
     try:
-        with _interrupts_raise():
+        with _interrupts_raise(), single_blas_thread():  # see surfkf.threads
             return int(args.func(args) or 0)
     except (Interrupted, KeyboardInterrupt):
         print("surfkf: interrupted", file=sys.stderr)

@@ -35,12 +35,17 @@ from .prior import offset_prior, prior_order, prior_stiffness, smoothness_weight
 from .solve import MapSolver
 from .surface import TriMesh
 from .templates import make_template
+from .threads import blas_single_threaded
 from .validate import as_directions, as_points, as_positive, as_sigma
 
 __all__ = ["FitResult", "fit_surface"]
 
-#: Minimum iterations of the adaptation phase (see fit_surface).
-WARMUP = 3
+#: Minimum iterations of the adaptation phase (see fit_surface).  One: a template that starts
+#: at the data (the implicit one) has nothing to adapt, and a far one keeps adapting anyway
+#: (its steps exceed a tenth of an edge, its robust scale is not yet annealed).
+WARMUP = 1
+#: Convergence: RMS step below this many mean edge lengths (with the relative energy test).
+STEP_TOL = 1e-3
 #: Upper bound of the robust inlier scale relative to the nominal sigma.
 ROBUST_MAX_SCALE = 20.0
 #: Data points per template vertex attached while the fit adapts (all points afterwards).
@@ -270,6 +275,13 @@ class _DataModel:
         return meas, st.energy, 1.0 - st.outlier
 
 
+def _settled(step_rms: float, E: float, E_bound: float, edge: float, tol: float) -> bool:
+    """Majorize-minimize stopping rule: the majorizer's minimizer is within ``STEP_TOL`` edges
+    and lowers it by less than ``tol`` (relative).  The majorizer touches the energy at the
+    current surface with the same gradient, so the surface is then stationary to that tolerance."""
+    return step_rms < STEP_TOL * edge and (E - E_bound) <= tol * max(abs(E), 1e-300)
+
+
 def ray_reach(edge: float, sigma) -> float:
     """How far along a ray its crossing is searched: :data:`RAY_REACH_EDGES` mean edge lengths,
     or :data:`RAY_REACH_SIGMAS` noise levels (the median of ``sigma``) if more."""
@@ -290,6 +302,7 @@ def _scaled(meas, weight: float):
     return type(meas)(meas.H, meas.Rinv * weight, meas.r)
 
 
+@blas_single_threaded
 def fit_surface(
     points,
     sigma=0.001,
@@ -368,9 +381,12 @@ def fit_surface(
     The adaptation attaches a fixed hash subsample of about ``ADAPT_POINTS_PER_VERTEX`` points
     per vertex (stiffnesses scaled to the full information) and solves to ``ADAPT_RTOL``; with
     ``measurement='slippery'`` it uses closest-point springs, and the slippery springs (the
-    frozen objective) start with the first majorize-minimize iteration.  The convergence test is
-    made on the true energy at the re-attached surface, which then also gives the posterior
-    system: no extra evaluation after the last step.
+    frozen objective) start with the first majorize-minimize iteration.  The iteration stops when
+    the step it would take is below ``STEP_TOL`` edges and lowers the majorizer by less than
+    ``tol`` (relative): the majorizer touches the energy at the current surface with the same
+    gradient, so that surface is stationary, and the step is not taken, so the system just built
+    is the posterior one (no re-attachment after the last step).  The older test on the true
+    energy at the re-attached surface still applies.
 
     With ``toward``, Gauss-Newton steps on the ray-consistent residuals follow
     (:meth:`surfkf.surface.TriMesh.ray_points`: a range sensor errs along its rays; closest
@@ -448,7 +464,7 @@ def fit_surface(
             # belong to one objective, so the decrease is a convergence test.
             E_prev = result.energy[-2] if frozen_at is not None and it > frozen_at else None
             result.energy[-1] = E
-            if E_prev is not None and (E_prev - E) / max(abs(E_prev), 1e-300) < tol and step_rms < 1e-3 * edge:
+            if E_prev is not None and (E_prev - E) / max(abs(E_prev), 1e-300) < tol and step_rms < STEP_TOL * edge:
                 result.converged = True
                 break
         if it == max_iterations:
@@ -460,13 +476,23 @@ def fit_surface(
         delta, info = solve(A, b, max(rtol, ADAPT_RTOL) if frozen_at is None else rtol)
         # Majorizer value after the step (exact: the offset energy is quadratic).
         E_new = E - float(b @ delta) + 0.5 * float(delta @ (A @ delta))
-        mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
         step_rms = float(np.sqrt(np.mean(delta**2)))
         stats = dict(
             iteration=it, energy=E, energy_bound=E_new, residual_rms=float(np.sqrt(np.mean(meas.r**2))),
             step_rms=step_rms, solver_iterations=info.iterations, solver_method=info.method,
             lam=lam, phase="adapt" if frozen_at is None else "mm", seconds=time.perf_counter() - t0,
         )
+        if frozen_at is not None and _settled(step_rms, E, E_new, edge, tol):
+            # The majorizer touches the energy here and its minimizer is within the tolerance:
+            # the surface is stationary.  The step is not taken, so the system above is the
+            # posterior one at the returned surface (no re-attachment to evaluate it).
+            stats["step_taken"] = False
+            result.iterations.append(stats)
+            result.converged = True
+            if callback is not None:
+                callback(it, mesh, stats)
+            break
+        mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
         if inlier is not None:
             stats["inlier_fraction"] = float(np.mean(inlier > 0.5))
             stats["sigma1"] = float(np.median(data.model.sigma1))
@@ -486,7 +512,7 @@ def fit_surface(
         data.frozen = True
         data.use_rays(U, ray_reach(edge, s))
         closest = (mesh, Ap, Ad)
-        steps = []
+        steps, settled = [], False
         for _ in range(RAY_ITERATIONS):
             t0 = time.perf_counter()
             N = mesh.vertex_normals
@@ -494,17 +520,21 @@ def fit_surface(
             Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
             Ad, bd = meas.normal_equations()
             delta, info = solve(_with_floor(Ap + Ad), bp + bd, rtol)
-            mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
             step_rms = float(np.sqrt(np.mean(delta**2)))
             steps.append(step_rms)
             stats = dict(iteration=len(result.iterations), energy=Ep + E_data,
                          residual_rms=float(np.sqrt(np.mean(meas.r**2))), step_rms=step_rms,
                          solver_iterations=info.iterations, solver_method=info.method, lam=lam, phase="ray",
                          seconds=time.perf_counter() - t0)
+            settled = step_rms < STEP_TOL * edge
+            if settled:  # below the tolerance: not taken, the system above is the final one
+                stats["step_taken"] = False
+            else:
+                mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
             result.iterations.append(stats)
             if callback is not None:
                 callback(stats["iteration"], mesh, stats)
-            if step_rms < 1e-3 * edge:
+            if settled:
                 break
         if len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
             # Not contracting (measured on 4 views of 64 x 48 pixels with a 642-vertex sphere:
@@ -513,12 +543,13 @@ def fit_surface(
             mesh, Ap, Ad = closest
             result.settings["ray_steps"] = 0
         else:
-            # the posterior system at the final surface and ray attachments
-            N = mesh.vertex_normals
-            meas, _, _ = data.terms(mesh, N)
-            Ap, _, _ = offset_prior(K, mesh.V, N, lam)
-            Ad, _ = meas.normal_equations()
-            result.settings["ray_steps"] = len(steps)
+            if not settled:
+                # the posterior system at the final surface and ray attachments
+                N = mesh.vertex_normals
+                meas, _, _ = data.terms(mesh, N)
+                Ap, _, _ = offset_prior(K, mesh.V, N, lam)
+                Ad, _ = meas.normal_equations()
+            result.settings["ray_steps"] = len(steps) - int(settled)
     # The posterior system at the final surface and attachments (the last evaluation above).
     result.system = (Ap + Ad).tocsr()
     result.settings["frozen_at"] = frozen_at

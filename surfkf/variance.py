@@ -122,17 +122,11 @@ def selinv_available() -> bool:
 
 
 def _single_thread():
-    """Limit BLAS to one thread while factoring many small patch matrices: on a busy machine
-    multithreaded LAPACK on 100x100 blocks is up to 50x slower.  No-op without threadpoolctl."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - optional
-        import contextlib
+    """One BLAS thread while factoring many small patch matrices: on a busy machine
+    multithreaded LAPACK on 100x100 blocks is up to 50x slower (:mod:`surfkf.threads`)."""
+    from .threads import single_blas_thread
 
-        return contextlib.nullcontext()
-    return threadpool_limits(1)
-
-
+    return single_blas_thread()
 
 
 def _exact_dense(A: sp.csr_matrix) -> np.ndarray:

@@ -211,3 +211,22 @@ def test_ray_steps_that_do_not_contract_leave_the_closest_point_fit(monkeypatch)
     assert any(it["phase"] == "ray" for it in kept.iterations)  # they were tried
     np.testing.assert_array_equal(kept.V, plain.V)
     assert abs(kept.system - plain.system).max() == 0.0
+
+
+def test_converged_fit_returns_the_posterior_system_at_its_own_surface():
+    # The last MM step is below the tolerance and not taken: the returned system must be the one
+    # assembled at the returned surface (eq. 12), not at the surface before a final step.
+    from surfkf.fit import STEP_TOL
+    from surfkf.prior import offset_prior, prior_stiffness
+
+    P = _sphere_points(8000, sigma=5e-4, seed=4)
+    res = fit_surface(P, sigma=5e-4, template="sphere", resolution=642, outliers="off")
+    assert res.converged
+    last = res.iterations[-1]
+    assert last["step_taken"] is False and last["step_rms"] < STEP_TOL * res.template.mean_edge_length
+    mesh = res.mesh
+    N = mesh.vertex_normals
+    Ap, _, _ = offset_prior(prior_stiffness(res.template, "thin-plate"), mesh.V, N, res.settings["prior_weight"])
+    Ad, _ = spring_terms(mesh, P, np.full(P.shape[0], 5e-4), mesh.closest_points(P), N).normal_equations()
+    A = (Ap + Ad).tocsr()
+    assert abs(res.system - A).max() <= 1e-9 * abs(A).max()
