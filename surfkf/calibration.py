@@ -533,12 +533,15 @@ def _assemble(noise, V, F, discretization, pull, post, s, gamma, frac, unobserve
 def _normal_residuals(points, V, F):
     """Distance of each point to the mesh and the triangle it is closest to.
 
-    Unsigned: the noise level uses only ``r^2``.
+    Unsigned: the noise level uses only ``r^2``.  The fit's own attachment (float32 query,
+    float64 location: round-off far below the noise) at half the cost of the exact
+    :func:`surfkf.metrics.closest_points`, which re-checks every point near an edge.
     """
-    from .metrics import closest_points
+    from .surface import TriMesh
 
-    cp = closest_points(as_points(points), V, F)
-    return cp.distances, cp.faces
+    P = as_points(points)
+    att = TriMesh(V, F).closest_points(P)
+    return np.linalg.norm(P - att.points, axis=1), att.face
 
 
 def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVariance:
