@@ -359,7 +359,7 @@ def fit_surface(
         Iterations of the adaptation phase at most (see Notes).
     tol : float
         Stop when the relative energy decrease falls below ``tol`` and the RMS step is below
-        ``1e-3`` of the mean edge length.
+        ``STEP_TOL`` (1e-3) of the mean edge length (see Notes).
     rtol : float
         Relative residual tolerance of each multigrid solve.
     callback : callable, optional
