@@ -88,7 +88,7 @@ def cli_template(kind, P, origins, nominal, resolution):
     if kind.startswith("fuse"):
         return fuse_template(Q, N, FuseSettings(), origins=origins, sigma=nominal, resolution=resolution)[1]
     keep = ~isolated_points(Q)
-    return implicit_or_sphere("auto", Q[keep], N[keep], resolution=resolution)[1]
+    return implicit_or_sphere("auto", Q[keep], N[keep], resolution=resolution, sigma=nominal)[1]  # as surfkf fit
 
 
 def run_fit(P, template, nominal, method):

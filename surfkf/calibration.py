@@ -345,6 +345,21 @@ def _ring_average(pattern: sp.csr_matrix, x: np.ndarray, rings: int) -> np.ndarr
     return num / den
 
 
+def _ridged_factor(M, floor: float = 0.0):
+    """``L D L^T`` of the singular PSD ``M + (floor + r mean(diag M)) I``, ``r`` the first of
+    :data:`DATA_RIDGES` whose pivot-free factorization succeeds (see :func:`estimator_variance`)."""
+    from .sampling import LDLFactor
+
+    n = M.shape[0]
+    scale = max(float(M.diagonal().mean()), 1e-300)
+    for k, rel in enumerate(DATA_RIDGES):
+        try:
+            return LDLFactor((M + sp.diags(np.full(n, floor + rel * scale))).tocsr())
+        except InputError:
+            if k == len(DATA_RIDGES) - 1:
+                raise
+
+
 def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0, posterior=None, factor=None,
                        _samples: bool = False):
     """``diag(A^-1 A_d A^-1)``: variance of the MAP estimate caused by the data noise (eq. 12).
@@ -400,14 +415,7 @@ def estimator_variance(A, A_data, *, n_samples: int = 32, rings: int = 3, rng=0,
     # pivoting, rounding can still turn a pivot that should vanish negative (measured on fits of
     # 2-3 mm noise: -4e8 against a largest 2e6 at 1e-10); a larger ridge then, whose share of
     # the samples' covariance stays below 1e-4 of A_d's mean diagonal.
-    scale = max(float(Ad.diagonal().mean()), 1e-300)
-    for k, rel in enumerate(DATA_RIDGES):
-        try:
-            Fd = LDLFactor((Ad + sp.diags(np.full(n, rel * scale))).tocsr())
-            break
-        except InputError:
-            if k == len(DATA_RIDGES) - 1:
-                raise
+    Fd = _ridged_factor(Ad)
     Z = rng.standard_normal((n, int(n_samples)))
     Y = np.asarray(Fd.L @ (np.sqrt(Fd.d)[:, None] * Z))[Fd.perm]  # covariance A_d (+ ridge)
     X = (LDLFactor(A) if factor is None else factor).solve(Y)
@@ -530,17 +538,16 @@ def _assemble(noise, V, F, discretization, pull, post, s, gamma, frac, unobserve
     return CalibratedVariance(noise + bias * bias, noise, bias, b * b, pull, post, s, gamma, frac)
 
 
-def _normal_residuals(points, V, F):
-    """Distance of each point to the mesh and the triangle it is closest to.
+def _normal_residuals(points, mesh):
+    """Distance of each point to ``mesh`` (a TriMesh) and the triangle it is closest to.
 
-    Unsigned: the noise level uses only ``r^2``.  The fit's own attachment (float32 query,
-    float64 location: round-off far below the noise) at half the cost of the exact
-    :func:`surfkf.metrics.closest_points`, which re-checks every point near an edge.
+    Unsigned: the noise level uses only ``r^2``.  The mesh's own closest-point query (float32
+    query, float64 location: round-off far below the noise; its raycasting scene is usually
+    cached by the fit) at half the cost of the exact :func:`surfkf.metrics.closest_points`,
+    which re-checks every point near an edge.
     """
-    from .surface import TriMesh
-
     P = as_points(points)
-    att = TriMesh(V, F).closest_points(P)
+    att = mesh.closest_points(P)
     return np.linalg.norm(P - att.points, axis=1), att.face
 
 
@@ -572,7 +579,7 @@ def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVaria
     Ad = (A - Ap).tocsr()
     Ad.data[np.abs(Ad.data) < 1e-13 * np.abs(A.data).max()] = 0.0
     Ad.eliminate_zeros()
-    r, faces = _normal_residuals(points, mesh.V, mesh.F)
+    r, faces = _normal_residuals(points, mesh)
     return calibrated_normal_variance(A, Ad, mesh.V, mesh.F, r, sigma, faces=faces, prior_force=force, **options)
 
 
@@ -632,8 +639,7 @@ def filter_estimator_variance(K_s, frame_information, *, lump: str = "rowsum", n
         if floor is None:  # a negligible ridge where no frame has data yet
             floor = 1e-12 * max(float(W.diagonal().mean()), 1e-300)
         if rows is None:
-            ridge = floor + 1e-10 * max(float(W.diagonal().mean()), 1e-300)
-            Fw = LDLFactor((W + sp.diags(np.full(n, ridge))).tocsr())
+            Fw = _ridged_factor(W, floor)
             Y = np.asarray(Fw.L @ (np.sqrt(Fw.d)[:, None] * rng.standard_normal((n, E.shape[1]))))[Fw.perm]
         else:
             H, rinv = rows

@@ -84,6 +84,9 @@ class FitResult:
     settings : dict
         The settings used (resolved defaults included).
     converged : bool
+        The majorize-minimize iteration (closest points) met its convergence test; the ray
+        steps that may follow are Gauss-Newton steps on another objective and do not change it
+        (``settings['ray_steps']``, ``settings['ray_kept']``).
     """
 
     mesh: TriMesh
@@ -275,11 +278,13 @@ class _DataModel:
         return meas, st.energy, 1.0 - st.outlier
 
 
-def _settled(step_rms: float, E: float, E_bound: float, edge: float, tol: float) -> bool:
-    """Majorize-minimize stopping rule: the majorizer's minimizer is within ``STEP_TOL`` edges
-    and lowers it by less than ``tol`` (relative).  The majorizer touches the energy at the
-    current surface with the same gradient, so the surface is then stationary to that tolerance."""
-    return step_rms < STEP_TOL * edge and (E - E_bound) <= tol * max(abs(E), 1e-300)
+def _settled(step_rms: float, E: float, E_bound: float, edge: float, tol: float, solved: bool) -> bool:
+    """Majorize-minimize stopping rule: the majorizer's minimizer (``solved``: the solve
+    converged, so the step is that minimizer, not a breakdown's zero) is within ``STEP_TOL``
+    edges and lowers it by less than ``tol`` (relative).  The majorizer touches the energy at
+    the current surface with the same gradient, so the surface is then stationary to that
+    tolerance."""
+    return solved and step_rms < STEP_TOL * edge and (E - E_bound) <= tol * max(abs(E), 1e-300)
 
 
 def ray_reach(edge: float, sigma) -> float:
@@ -394,8 +399,9 @@ def fit_surface(
     noise on the benchmark objects), with the frozen sensor model and prior; points whose ray
     does not cross the surface within :data:`RAY_REACH_EDGES` edges (or :data:`RAY_REACH_SIGMAS`
     noise levels) keep their closest point.
-    If the steps do not contract (:data:`RAY_CONTRACTION`), the closest-point fit is kept
-    (``settings['ray_steps'] = 0``).  These steps change the objective, so they are not part of
+    If the steps neither settle (a step below ``STEP_TOL`` edges) nor contract
+    (:data:`RAY_CONTRACTION`), the closest-point fit is kept (``settings['ray_kept'] = False``;
+    ``settings['ray_steps']`` counts the steps taken and kept).  These steps change the objective, so they are not part of
     ``energy`` (their statistics are in ``iterations`` with ``phase='ray'``); ``system`` is then
     the one at the final ray attachments.
     """
@@ -482,7 +488,7 @@ def fit_surface(
             step_rms=step_rms, solver_iterations=info.iterations, solver_method=info.method,
             lam=lam, phase="adapt" if frozen_at is None else "mm", seconds=time.perf_counter() - t0,
         )
-        if frozen_at is not None and _settled(step_rms, E, E_new, edge, tol):
+        if frozen_at is not None and _settled(step_rms, E, E_new, edge, tol, info.converged):
             # The majorizer touches the energy here and its minimizer is within the tolerance:
             # the surface is stationary.  The step is not taken, so the system above is the
             # posterior one at the returned surface (no re-attachment to evaluate it).
@@ -526,8 +532,10 @@ def fit_surface(
                          residual_rms=float(np.sqrt(np.mean(meas.r**2))), step_rms=step_rms,
                          solver_iterations=info.iterations, solver_method=info.method, lam=lam, phase="ray",
                          seconds=time.perf_counter() - t0)
-            settled = step_rms < STEP_TOL * edge
-            if settled:  # below the tolerance: not taken, the system above is the final one
+            # Gauss-Newton: settled when the (converged) step is below the tolerance; it is then
+            # not taken and the system above is the final one
+            settled = info.converged and step_rms < STEP_TOL * edge
+            if settled:
                 stats["step_taken"] = False
             else:
                 mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
@@ -536,12 +544,12 @@ def fit_surface(
                 callback(stats["iteration"], mesh, stats)
             if settled:
                 break
-        if len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
-            # Not contracting (measured on 4 views of 64 x 48 pixels with a 642-vertex sphere:
-            # 0.66 then 0.56 mm): the crossings are not a small correction there; keep the
-            # closest-point fit.
+        if not settled and len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
+            # Not contracting (4 views of 64 x 48 pixels, a 642-vertex sphere: 0.48 then
+            # 0.30 mm, tests/test_fit.py): the crossings are not a small correction there;
+            # keep the closest-point fit.
             mesh, Ap, Ad = closest
-            result.settings["ray_steps"] = 0
+            result.settings["ray_steps"], result.settings["ray_kept"] = 0, False
         else:
             if not settled:
                 # the posterior system at the final surface and ray attachments
@@ -549,7 +557,8 @@ def fit_surface(
                 meas, _, _ = data.terms(mesh, N)
                 Ap, _, _ = offset_prior(K, mesh.V, N, lam)
                 Ad, _ = meas.normal_equations()
-            result.settings["ray_steps"] = len(steps) - int(settled)
+            # steps taken; the surface and system are the ray-attached ones even with none taken
+            result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - int(settled), True
     # The posterior system at the final surface and attachments (the last evaluation above).
     result.system = (Ap + Ad).tocsr()
     result.settings["frozen_at"] = frozen_at

@@ -123,13 +123,13 @@ def sensors_known(scans, box=None) -> list:
         gross outliers along the rays reach toward the sensors, and their full bounding box
         contained 2 of 12 cameras on the benchmark scans.
     """
-    scans = [(as_points(P), fr) for P, fr in scans]
+    scans = list(scans)
     if not scans:
         return []
-    allP = np.vstack([P for P, _ in scans])
     if box is not None:
         lo, hi = np.asarray(box, dtype=np.float64)
     else:
+        allP = np.vstack([as_points(P) for P, _ in scans])
         lo, hi = np.quantile(allP, [0.01, 0.99], axis=0) if allP.shape[0] else (np.zeros(3), np.zeros(3))
     out = []
     for _, fr in scans:
@@ -142,14 +142,17 @@ def sensors_known(scans, box=None) -> list:
 def sensor_directions(scans):
     """Per-point directions toward the sensors, ``(sum n_i, 3) float64``, or None.
 
-    None unless every scan's sensor position is known (:func:`sensors_known`): a fit attaches
-    points along these rays (:func:`surfkf.fit.fit_surface`'s ``toward``), where a wrong or
-    sign-ambiguous direction (parallel views) would attach them to the wrong surface.
+    Rows of a scan whose sensor position is not known (:func:`sensors_known`) are zero: no ray,
+    so a fit attaches those points to their closest points (:func:`surfkf.fit.fit_surface`'s
+    ``toward``, :meth:`surfkf.surface.TriMesh.ray_points`), where a wrong or sign-ambiguous
+    direction (parallel views) would attach them to the wrong surface.  None when no scan's
+    sensor is known.
     """
     scans = list(scans)
-    if not scans or not all(sensors_known(scans)):
+    known = sensors_known(scans)
+    if not any(known):
         return None
-    return np.vstack([fr.toward_sensor(P) for P, fr in scans])
+    return np.vstack([fr.toward_sensor(P) if k else np.zeros((np.shape(P)[0], 3)) for (P, fr), k in zip(scans, known)])
 
 
 def scan_normals(scans, *, k: int = 20) -> list:

@@ -747,7 +747,10 @@ class MapSolver:
             sm = ("gauss_seidel", {"sweep": "symmetric"})
             change_smoothers(self.ml, sm, sm)
         self.ml.coarse_solver = coarse_grid_solver(COARSE_SOLVER)
-        self._cycle = VCycle(self.ml.levels, previous=getattr(self, "_cycle", None))
+        previous = getattr(self, "_cycle", None)
+        # a cycle that fell back to float64 (float32 range exceeded) stays in float64 for good
+        self._cycle = VCycle(self.ml.levels, dtype=np.float32 if previous is None else previous.dtype,
+                             previous=previous)
 
     def update(self, A, *, lumped=None) -> None:
         """Replace the matrix, reusing the hierarchy's interpolation.

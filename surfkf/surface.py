@@ -46,6 +46,16 @@ class Attachment:
         return int(self.face.shape[0])
 
 
+def _barycentric(uv) -> np.ndarray:
+    """Barycentric coordinates ``(m, 3) float64`` from open3d's ``primitive_uvs``: (u, v) weigh
+    vertices 1 and 2, vertex 0 gets 1 - u - v; clipped to the triangle and renormalized (the
+    float32 answer can fall just outside)."""
+    uv = np.asarray(uv, dtype=np.float64)
+    bary = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+    np.clip(bary, 0.0, 1.0, out=bary)
+    return bary / bary.sum(axis=1, keepdims=True)
+
+
 def barycentric_matrix(F: np.ndarray, face: np.ndarray, bary: np.ndarray, n_vertices: int) -> sp.csr_matrix:
     """Interpolation matrix ``H : (m, n)`` with ``H @ V = sum_k bary[:, k] V[F[face, k]]``.
 
@@ -191,13 +201,11 @@ class TriMesh:
             return Attachment(np.zeros(0, np.int64), z, z, z)
         res = self._scene.compute_closest_points(o3d.core.Tensor(P.astype(np.float32)))
         face = res["primitive_ids"].numpy().astype(np.int64)
-        uv = res["primitive_uvs"].numpy().astype(np.float64)
-        # open3d's (u, v) weight vertices 1 and 2; vertex 0 gets 1 - u - v.
-        bary = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
-        np.clip(bary, 0.0, 1.0, out=bary)
-        bary /= bary.sum(axis=1, keepdims=True)
-        tri = self.V[self.F[face]]  # (m, 3, 3)
-        pts = np.einsum("mk,mkj->mj", bary, tri)
+        return self._attachment(face, _barycentric(res["primitive_uvs"].numpy()))
+
+    def _attachment(self, face, bary) -> Attachment:
+        """The attachment at ``bary`` in triangles ``face``, located in float64."""
+        pts = np.einsum("mk,mkj->mj", bary, self.V[self.F[face]])
         return Attachment(face, bary, pts, self.face_normals[face])
 
     def ray_points(self, P, toward, reach: float) -> tuple[Attachment, np.ndarray]:
@@ -246,15 +254,11 @@ class TriMesh:
         face = np.zeros(P.shape[0], np.int64)
         bary = np.zeros((P.shape[0], 3))
         face[hit] = res["primitive_ids"].numpy()[hit].astype(np.int64)
-        uv = res["primitive_uvs"].numpy()[hit].astype(np.float64)
-        b = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
-        np.clip(b, 0.0, 1.0, out=b)
-        bary[hit] = b / b.sum(axis=1, keepdims=True)
+        bary[hit] = _barycentric(res["primitive_uvs"].numpy()[hit])
         if not hit.all():  # the rest: closest points (queried for them only)
             miss = self.closest_points(P[~hit])
             face[~hit], bary[~hit] = miss.face, miss.bary
-        pts = np.einsum("mk,mkj->mj", bary, self.V[self.F[face]])
-        return Attachment(face, bary, pts, self.face_normals[face]), hit
+        return self._attachment(face, bary), hit
 
     def interpolation_matrix(self, att: Attachment) -> sp.csr_matrix:
         """``H : (m, n)`` barycentric interpolation matrix of an attachment (eq. 10)."""

@@ -5,7 +5,9 @@ with a few dense BLAS calls among them (dot products, norms, small factorization
 threads started for those few calls then spin and take the CPU from the single-threaded rest
 (and from open3d's own worker threads): on 2 cores a norm of a 13k-vector inside CG took
 1.2 ms instead of 4 us, a 40k-vertex depth frame lost 25 %, ``surfkf fit`` on the benchmark
-scans 0.6 s of 4.9 s (``scripts/bench.py``).  threadpoolctl restores the setting on exit.
+scans 0.6 s of 4.9 s (``scripts/bench.py``); multithreaded LAPACK on the 100x100 patch matrices of
+the exact variance was up to 50x slower on a busy machine.  threadpoolctl restores the setting
+on exit.
 """
 
 from __future__ import annotations

@@ -25,8 +25,9 @@ import scipy.sparse as sp
 
 from .errors import InputError
 from .sampling import LDLFactor, _as_sym_csr, _as_weights, _default_solver, sample_posterior, sample_prior
+from .threads import single_blas_thread
 from .validate import as_positive, as_rng, as_vertices, as_faces
-from .variance import DENSE_MAX, VarianceResult, _single_thread, posterior_variance, selinv_available
+from .variance import DENSE_MAX, VarianceResult, posterior_variance, selinv_available
 
 __all__ = [
     "posterior_variance",
@@ -257,7 +258,7 @@ def trace_inverse_product(A, M, *, method: str = "auto", n_probes: int = 64, rng
         method = "exact" if (n <= DENSE_MAX or selinv_available()) else "hutchinson"
     if method == "exact":
         if n <= DENSE_MAX and not (n > 500 and selinv_available()):
-            with _single_thread():
+            with single_blas_thread():
                 Z = np.linalg.inv(A.toarray())
             return float(np.sum(Z * M.toarray())), 0.0
         if not selinv_available():

@@ -178,16 +178,12 @@ def as_directions(U, n: int, name: str = "toward") -> np.ndarray:
     ``U`` may also be a list of ``(n_i, 3)`` arrays (one per scan), stacked in order.
     """
     if isinstance(U, (list, tuple)):
-        parts = [_as_float_array(u, f"{name}[{i}]") for i, u in enumerate(U)]
-        bad = [i for i, u in enumerate(parts) if u.ndim != 2 or u.shape[1] != 3]
-        if bad:
-            raise InputError(f"{name}[{bad[0]}]: expected shape (n_i, 3), got shape {parts[bad[0]].shape}")
+        parts = [as_points(u, f"{name}[{i}]") for i, u in enumerate(U)]
         a = np.vstack(parts) if parts else np.zeros((0, 3))
     else:
-        a = _as_float_array(U, name)
-    if a.shape != (n, 3) or not np.isfinite(a).all():
-        raise InputError(f"{name}: expected finite directions of shape ({n}, 3), got shape {a.shape}"
-                         + ("" if a.shape != (n, 3) else " with non-finite values"))
+        a = as_points(U, name)
+    if a.shape[0] != n:
+        raise InputError(f"{name}: expected {n} directions (one per point), got {a.shape[0]}")
     return a
 
 

@@ -46,6 +46,7 @@ import scipy.sparse as sp
 
 from .errors import InputError, SurfkfError
 from .sampling import _as_sym_csr, _default_solver, sqrt_factor
+from .threads import single_blas_thread
 from .validate import as_rng
 
 __all__ = [
@@ -121,16 +122,8 @@ def selinv_available() -> bool:
 # ----------------------------------------------------------------------------- exact
 
 
-def _single_thread():
-    """One BLAS thread while factoring many small patch matrices: on a busy machine
-    multithreaded LAPACK on 100x100 blocks is up to 50x slower (:mod:`surfkf.threads`)."""
-    from .threads import single_blas_thread
-
-    return single_blas_thread()
-
-
 def _exact_dense(A: sp.csr_matrix) -> np.ndarray:
-    with _single_thread():
+    with single_blas_thread():
         try:
             c = sla.cholesky(A.toarray(), lower=True)
         except np.linalg.LinAlgError:
@@ -277,7 +270,7 @@ def _patch_pieces(A: sp.csr_matrix, X: np.ndarray, AX: np.ndarray, labels: np.nd
 def _samples_rbmc(A, W, solver, n_samples, rng, rtol, patch_size, n_partitions):
     t0 = time.perf_counter()
     Z = rng.standard_normal((W.shape[0], n_samples))
-    with _single_thread():  # vector BLAS inside CG gains nothing from threads on a busy machine
+    with single_blas_thread():  # vector BLAS inside CG gains nothing from threads on a busy machine
         X, info = solver.solve(np.asarray(W.T @ Z), rtol=rtol)  # x_s ~ N(0, A^-1): perturbation-optimization
     X = X.reshape(A.shape[0], n_samples)
     AX = np.asarray(A @ X)
@@ -286,7 +279,7 @@ def _samples_rbmc(A, W, solver, n_samples, rng, rtol, patch_size, n_partitions):
     k, labels = _choose_patches(G, patch_size, rng)
     best = None
     sizes = []
-    with _single_thread():
+    with single_blas_thread():
         for p in range(n_partitions):
             if p:
                 labels = _voronoi_patches(G, k, rng)

@@ -9,6 +9,8 @@ from surfkf.measurements import point_to_plane_terms, spring_terms
 from surfkf.surface import TriMesh
 from surfkf.templates import icosphere, make_template, surrounds
 
+from ray_scans import ray_scans
+
 
 def _sphere_points(m, radius=0.1, sigma=5e-4, seed=0):
     rng = np.random.default_rng(seed)
@@ -137,26 +139,10 @@ def test_adapt_subsample_is_order_and_precision_independent():
     assert hash_subsample(P, 1.0).all()
 
 
-def _ray_scans(R=0.05, sigma=4e-3, per_view=10000, seed=0):
-    """Along-ray noise on a sphere seen by 6 sensors all round: points, directions toward them."""
-    rng = np.random.default_rng(seed)
-    sensors = 0.4 * np.vstack([np.eye(3), -np.eye(3)])
-    P, U = [], []
-    for o in sensors:
-        d = rng.standard_normal((4 * per_view, 3))
-        x = R * d / np.linalg.norm(d, axis=1, keepdims=True)
-        u = o - x
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        x, u = x[np.einsum("ij,ij->i", x, u) > 0.1 * R][:per_view], u[np.einsum("ij,ij->i", x, u) > 0.1 * R][:per_view]
-        P.append(x - sigma * rng.standard_normal((x.shape[0], 1)) * u)
-        U.append(u)
-    return np.vstack(P), np.vstack(U)
-
-
 def test_ray_attachments_are_unbiased_where_closest_points_are_not():
     V, F = icosphere(5, 0.05)
     mesh = TriMesh(V, F)
-    P, U = _ray_scans()
+    P, U = ray_scans()
     cp = mesh.closest_points(P)
     ra, hit = mesh.ray_points(P, U, 0.03)
     assert hit.mean() > 0.98
@@ -177,7 +163,7 @@ def test_ray_attachments_are_unbiased_where_closest_points_are_not():
 
 
 def test_fit_along_sensor_rays_removes_the_curvature_bias():
-    P, U = _ray_scans()
+    P, U = ray_scans()
     T = TriMesh(*icosphere(4, 0.05))
     plain = fit_surface(P, 4e-3, T)
     rays = fit_surface(P, 4e-3, T, toward=U)
@@ -189,7 +175,8 @@ def test_fit_along_sensor_rays_removes_the_curvature_bias():
     r1 = np.linalg.norm(rays.V, axis=1).mean() - 0.05 - b
     assert r0 > 0.5 * (0.5 * 4e-3**2 * 0.5 / 0.05)  # kappa e^2 <sin^2 theta> / 2, <sin^2> ~ 1/2: measured 122 um
     assert abs(r1) < 0.1 * r0  # measured 0.4 um
-    assert rays.settings["ray_steps"] >= 1 and rays.iterations[-1]["phase"] == "ray"
+    assert rays.settings["ray_steps"] >= 1 and rays.settings["ray_kept"] is True
+    assert rays.iterations[-1]["phase"] == "ray"
     assert plain.settings.get("ray_steps") is None
     with pytest.raises(InputError, match="toward"):
         fit_surface(P, 4e-3, T, toward=U[:-1])
@@ -199,16 +186,21 @@ def test_fit_along_sensor_rays_removes_the_curvature_bias():
         fit_surface(P, 4e-3, T, toward="up")
 
 
-def test_ray_steps_that_do_not_contract_leave_the_closest_point_fit(monkeypatch):
-    import surfkf.fit as fit_module
+def test_ray_steps_that_do_not_contract_leave_the_closest_point_fit():
+    # 4 views of 64 x 48 pixels, a 642-vertex sphere: the crossings are no small correction there
+    # (ray steps 0.48 then 0.30 mm, neither below the tolerance), so the closest-point fit stands
+    from surfkf.shapes import blob
+    from surfkf.simulate import Intrinsics, depth_scan_to_points, static_sequence
 
-    P, U = _ray_scans(per_view=3000)
-    T = TriMesh(*icosphere(3, 0.05))
-    plain = fit_surface(P, 4e-3, T)
-    monkeypatch.setattr(fit_module, "RAY_CONTRACTION", 0.0)  # no second step is small enough
-    kept = fit_surface(P, 4e-3, T, toward=U)
-    assert kept.settings["ray_steps"] == 0
-    assert any(it["phase"] == "ray" for it in kept.iterations)  # they were tried
+    V, F = blob(3)
+    seq = static_sequence(V, F, n_views=4, sigma=1e-3, intrinsics=Intrinsics.from_fov(64, 48, 40.0), rng=0)
+    P = [depth_scan_to_points(fr.scan).points_world for fr in seq.frames]
+    U = [fr.camera.pose[:3, 3] - p for p, fr in zip(P, seq.frames)]
+    plain = fit_surface(P, 1e-3, "sphere", resolution=642)
+    kept = fit_surface(P, 1e-3, "sphere", resolution=642, toward=U)
+    rays = [it["step_rms"] for it in kept.iterations if it["phase"] == "ray"]
+    assert len(rays) == 2 and rays[1] > 0.5 * rays[0]  # they were tried, and did not contract
+    assert kept.settings["ray_steps"] == 0 and kept.settings["ray_kept"] is False
     np.testing.assert_array_equal(kept.V, plain.V)
     assert abs(kept.system - plain.system).max() == 0.0
 

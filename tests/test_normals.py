@@ -84,3 +84,7 @@ def test_sensors_known_ignores_outliers_reaching_toward_the_sensors():
     # world-frame points with an identity pose, or a parallel view: no sensor positions, no rays
     assert sensors_known([(P, _frame([0.0, 0, 0]))]) == [False]
     assert sensor_directions([(P, _frame([0.0, 0, 0], parallel=True))]) is None
+    # mixed: the scan without a sensor position gets zero rows (no ray), the other its rays
+    U = sensor_directions([scans[0], (P[back], _frame([0.0, 0, 0]))])
+    n0 = scans[0][0].shape[0]
+    assert np.allclose(np.linalg.norm(U[:n0], axis=1), 1.0) and not U[n0:].any()

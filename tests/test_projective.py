@@ -223,9 +223,9 @@ def test_step_along_sensor_rays_removes_the_curvature_bias_of_closest_points():
     # out by about kappa (e sin theta)^2 / 2, the rays do not (beyond the linear mesh's offset)
     from surfkf.calibration import discretization_offset
     from surfkf.shapes import icosphere
-    from test_fit import _ray_scans
+    from ray_scans import ray_scans
 
-    P, U = _ray_scans()
+    P, U = ray_scans()
     T = TriMesh(*icosphere(4, 0.05))
     b = discretization_offset(T.V, T.F).mean()
     bias = {}

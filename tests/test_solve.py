@@ -285,7 +285,12 @@ def test_vcycle_reuses_the_transfers_copies_after_an_update():
         assert R_a is R_b and P_a is P_b  # unchanged transfers: the same float32 copies
     assert not np.array_equal(before._levels[0][0].data, after._levels[0][0].data)
     fresh = VCycle(s.ml.levels, dtype=np.float64, previous=after)  # another precision: new copies
-    assert fresh._levels[0][1] is not after._levels[0][1] and fresh._levels[0][1].dtype == np.float64
+    assert fresh._levels[0][1].dtype == np.float64
+    # a cycle that fell back to float64 (what VCycle does when float32 overflows) stays there
+    after.dtype = np.dtype(np.float64)
+    after._build(None)
+    s.update(A)
+    assert s._cycle.dtype == np.float64 and s._cycle._levels[0][0].dtype == np.float64
 
 
 def test_grid_prolongation_interpolates_linear_fields_exactly():
