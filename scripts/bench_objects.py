@@ -4,6 +4,7 @@
     python scripts/bench_objects.py [--objects torus thinbox peanut blob9] [--views 12 4 3 2]
                                     [--width 320] [--sigma 1] [--outliers 0.05] [--outlier-mode ray]
                                     [--sigma-model constant] [--seed 5] [--out DIR]
+                                    [--commands depth-fuse points-fuse fit]
 
 For every object x number of views it simulates all-round depth scans
 (:func:`surfkf.simulate.static_sequence`: a ring of cameras at +-30 degrees elevation, along-ray
@@ -54,7 +55,11 @@ def make_object(name: str):
     raise SystemExit(f"unknown object {name!r}: torus, thinbox, peanut or blob<seed>")
 
 
-def run_case(name, views, width, sigma, outliers, out: Path, seed: int = 5, **scan_options) -> list:
+COMMANDS = ("depth-fuse", "points-fuse", "fit")
+
+
+def run_case(name, views, width, sigma, outliers, out: Path, seed: int = 5, commands=COMMANDS,
+             **scan_options) -> list:
     from surfkf.io import read_mesh_data
     from surfkf.metrics import compare_meshes, signed_distances
     from surfkf.simulate import Intrinsics, static_sequence, write_sequence
@@ -65,10 +70,14 @@ def run_case(name, views, width, sigma, outliers, out: Path, seed: int = 5, **sc
                           rng=seed, outlier_fraction=outliers, **scan_options)
     rows = []
     for kind in ("depth", "points"):
+        if f"{kind}-fuse" not in commands and (kind == "depth" or "fit" not in commands):
+            continue
         man = write_sequence(out / kind, seq, kind=kind)
-        runs = [("fuse", ["fuse", str(man), "-o", str(out / f"{kind}_fuse")], out / f"{kind}_fuse" / "surface.ply",
-                 out / f"{kind}_fuse" / "report.json")]
-        if kind == "points":
+        runs = []
+        if f"{kind}-fuse" in commands:
+            runs.append(("fuse", ["fuse", str(man), "-o", str(out / f"{kind}_fuse")],
+                         out / f"{kind}_fuse" / "surface.ply", out / f"{kind}_fuse" / "report.json"))
+        if kind == "points" and "fit" in commands:
             runs.append(("fit", ["fit", str(man), "-o", str(out / "fit.ply"), "--report", str(out / "fit.json")],
                          out / "fit.ply", out / "fit.json"))
         for what, cmd, ply, rep_path in runs:
@@ -105,6 +114,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=5, help="seed of the simulated scans (noise, outliers) [5]")
     ap.add_argument("--out", default=None, help="work folder [a temporary one]")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--commands", nargs="+", choices=COMMANDS, default=list(COMMANDS),
+                    help="what to run on every case [all: depth-fuse points-fuse fit]")
     args = ap.parse_args(argv)
     base = Path(args.out or tempfile.mkdtemp(prefix="surfkf-objects-"))
     rows = []
@@ -113,7 +124,8 @@ def main(argv=None) -> int:
     for name in args.objects:
         for views in args.views:
             for r in run_case(name, views, args.width, args.sigma * 1e-3, args.outliers, base / f"{name}_{views}",
-                              seed=args.seed, outlier_mode=args.outlier_mode, sigma_model=args.sigma_model):
+                              seed=args.seed, commands=args.commands, outlier_mode=args.outlier_mode,
+                              sigma_model=args.sigma_model):
                 rows.append(r)
                 if r["rc"]:
                     print(f"| {name} | {views} | {r['frames']} | {r['command']} | failed (exit {r['rc']}): "

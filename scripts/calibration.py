@@ -129,10 +129,9 @@ def calibrated(kind, est, P, nominal):
     from surfkf import calibration
 
     pts = np.vstack(P)
-    sig = np.full(pts.shape[0], nominal)
     if kind.startswith("fuse"):
         return calibration.calibrated_fuser_variance(est, [(p, nominal) for p in P])
-    return calibration.calibrated_fit_variance(est, pts, sig)
+    return calibration.calibrated_fit_variance(est, pts)
 
 
 def one_case(obj, sigma, resolution, kind, seed, with_cal=True):

@@ -538,35 +538,44 @@ def _assemble(noise, V, F, discretization, pull, post, s, gamma, frac, unobserve
     return CalibratedVariance(noise + bias * bias, noise, bias, b * b, pull, post, s, gamma, frac)
 
 
-def _normal_residuals(points, mesh):
-    """Distance of each point to ``mesh`` (a TriMesh) and the triangle it is closest to.
+def _normal_residuals(points, mesh, attachment=None):
+    """Distance of each point from ``mesh`` (a TriMesh) along the normal, and its triangle.
 
-    Unsigned: the noise level uses only ``r^2``.  The mesh's own closest-point query (float32
-    query, float64 location: round-off far below the noise; its raycasting scene is usually
-    cached by the fit) at half the cost of the exact :func:`surfkf.metrics.closest_points`,
-    which re-checks every point near an edge.
+    Unsigned: the noise level uses only ``r^2``.  With the ``attachment`` the system was
+    assembled with (:attr:`surfkf.fit.FitResult.attachment`), the distance from the attached
+    triangle's plane: the part of the residual the normal offsets see (for a closest point the
+    whole residual; along a sensor ray its normal component).  Otherwise the mesh's own
+    closest-point query (float32 query, float64 location: round-off far below the noise) at
+    half the cost of the exact :func:`surfkf.metrics.closest_points`, which re-checks every
+    point near an edge.
     """
     P = as_points(points)
+    if attachment is not None and len(attachment) == P.shape[0]:
+        r = np.abs(np.einsum("ij,ij->i", attachment.normals, P - attachment.points))
+        return r, attachment.face
     att = mesh.closest_points(P)
     return np.linalg.norm(P - att.points, axis=1), att.face
 
 
-def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVariance:
+def calibrated_fit_variance(result, points, sigma=None, **options) -> CalibratedVariance:
     """:func:`calibrated_normal_variance` of a :class:`surfkf.fit.FitResult`.
 
     The data part is ``result.system`` minus the prior part rebuilt from the result
     (``lam K o N N^T`` with ``K`` the template's stiffness and ``lam = settings['prior_weight']``,
     exactly as :func:`surfkf.fit.fit_surface` assembles it), whose force at the fitted surface
-    gives the (optional) prior-pull term; residuals are the distances of ``points`` to the fitted
-    mesh.
+    gives the (optional) prior-pull term; residuals are the distances of ``points`` from the
+    fitted mesh along the normal, at the attachments the system was built with
+    (``result.attachment``: closest points or sensor-ray crossings; closest points if absent).
 
     Parameters
     ----------
     result : FitResult
     points : (m, 3) float64
         The points that were fitted (world frame).
-    sigma : float or (m,) float64
-        Their nominal noise (as passed to ``fit_surface``).
+    sigma : float or (m,) float64, optional
+        The noise level ``A_data`` was built with.  Default: ``result.data_sigma`` (the given
+        sigma times the robust sensor's inlier scale, which exceeds 1 where the data are
+        noisier than stated); the calibrated noise level is relative to it.
     **options
         Passed to :func:`calibrated_normal_variance`.
     """
@@ -579,7 +588,11 @@ def calibrated_fit_variance(result, points, sigma, **options) -> CalibratedVaria
     Ad = (A - Ap).tocsr()
     Ad.data[np.abs(Ad.data) < 1e-13 * np.abs(A.data).max()] = 0.0
     Ad.eliminate_zeros()
-    r, faces = _normal_residuals(points, mesh)
+    r, faces = _normal_residuals(points, mesh, result.attachment)
+    if sigma is None:
+        if result.data_sigma is None:
+            raise InputError("sigma: the result has no data_sigma; pass the noise level its system was built with")
+        sigma = result.data_sigma
     return calibrated_normal_variance(A, Ad, mesh.V, mesh.F, r, sigma, faces=faces, prior_force=force, **options)
 
 

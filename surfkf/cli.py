@@ -261,7 +261,7 @@ def _cmd_fit(args) -> int:
         from .calibration import CALIBRATION_ERRORS, calibrated_fit_variance
 
         try:
-            cal = calibrated_fit_variance(res, P, s)
+            cal = calibrated_fit_variance(res, P)
         except CALIBRATION_ERRORS as e:  # e.g. a system the sparse factorization cannot take
             print(f"surfkf: warning: calibrated variance failed ({e}); writing the posterior variance", file=sys.stderr)
         else:

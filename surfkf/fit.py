@@ -33,7 +33,7 @@ from .errors import InputError
 from .measurements import point_to_plane_terms, spring_terms
 from .prior import offset_prior, prior_order, prior_stiffness, smoothness_weight
 from .solve import MapSolver
-from .surface import TriMesh
+from .surface import Attachment, TriMesh
 from .templates import make_template
 from .threads import blas_single_threaded
 from .validate import as_directions, as_points, as_positive, as_sigma
@@ -56,14 +56,20 @@ ADAPT_RTOL = 1e-3
 #: are dropped (1e-7: far below the float32 precision of the attachments; 3x fewer pairs than
 #: the exhaustive default of :func:`surfkf.slippery.slippery_terms`).
 SLIPPERY_PRUNE_LOG = 16.0
-#: Ray-consistent steps after the closest-point fit when the sensors are known (``toward``; see
-#: fit_surface), and how far along a ray (in mean edge lengths) its crossing is searched.
-RAY_ITERATIONS = 2
+#: Ray-consistent Gauss-Newton steps (at most) from the adapted surface when the sensors are
+#: known (``toward``; see fit_surface), as a correction after the closest-point fit, and how far
+#: along a ray (in mean edge lengths) its crossing is searched.  From the adapted surface the
+#: benchmark scans took one step (the second, 1.5 um, was below the tolerance), the sphere of
+#: tests/test_fit.py two, blob3 at 2 mm noise three.  As a correction, more than two steps let
+#: a slowly contracting correction pass (the quick benchmark's 832-vertex template: 0.19, 0.10,
+#: 0.05, 0.04 mm kept gave 0.68 mm chamfer; the closest-point fit, 0.51 mm).
+RAY_ITERATIONS, RAY_CORRECTION_ITERATIONS = 4, 2
 RAY_REACH_EDGES = 3.0
 #: ... or this many noise levels, if more (noise comparable to the edges).
 RAY_REACH_SIGMAS = 4.0
-#: The ray steps are kept only if the last is at most this fraction of the first (a contracting
-#: correction); otherwise the closest-point fit stands.
+#: Ray steps from the adapted surface go on while each is at most this fraction of the one
+#: before; as a correction after the closest-point fit they are kept if the last is at most this
+#: fraction of the first (otherwise the closest-point fit stands).
 RAY_CONTRACTION = 0.5
 
 
@@ -84,9 +90,21 @@ class FitResult:
     settings : dict
         The settings used (resolved defaults included).
     converged : bool
-        The majorize-minimize iteration (closest points) met its convergence test; the ray
-        steps that may follow are Gauss-Newton steps on another objective and do not change it
-        (``settings['ray_steps']``, ``settings['ray_kept']``).
+        The iteration that produced ``mesh`` met its convergence test: the majorize-minimize
+        iteration (closest points), or with ``toward`` the ray steps when they are kept
+        (``settings['ray_kept']``): their last step was below the tolerance.
+    system : (n, n) csr_matrix
+        Posterior information of the normal offsets at ``mesh`` (prior plus linearized data
+        term, eqs. 12, 31).
+    attachment : surfkf.surface.Attachment or None
+        Where every point was attached when ``system`` was assembled at ``mesh`` (closest points
+        or ray crossings); ``None`` where no single attachment exists (slippery springs) or the
+        last assembly used the adaptation's subsample.
+    data_sigma : (m,) float64
+        Noise level of every point in that data term: the given ``sigma`` times the robust
+        sensor's inlier scale (eq. 35; 1 with ``outliers='off'``).  ``system``'s data part was
+        built with it, so it is what residuals are measured against
+        (:func:`surfkf.calibration.calibrated_fit_variance`).
     """
 
     mesh: TriMesh
@@ -96,6 +114,8 @@ class FitResult:
     settings: dict = field(default_factory=dict)
     converged: bool = False
     system: sp.csr_matrix | None = None
+    attachment: Attachment | None = None
+    data_sigma: np.ndarray | None = None
 
     def normal_variance(self, method: str = "auto", rng=0) -> np.ndarray:
         """Posterior variance ``(n,)`` of each vertex along its normal: ``diag(A^-1)`` (App. C).
@@ -202,6 +222,7 @@ class _DataModel:
         self.use_all = False
         self.toward = None  # (m, 3) directions toward the sensors: attach along the rays
         self.reach = None
+        self.last = None  # (mesh, Attachment) of the last evaluation with every point
 
     def attach(self, mesh, P):
         """Closest points, or (after :meth:`use_rays`) the crossings of the points' sensor rays."""
@@ -209,9 +230,18 @@ class _DataModel:
             return mesh.closest_points(P)
         return mesh.ray_points(P, self.toward, self.reach)[0]
 
-    def use_rays(self, toward, reach: float) -> None:
-        """From now on attach every point where its sensor ray crosses the surface."""
-        self.toward, self.reach = toward, float(reach)
+    def noise_levels(self) -> np.ndarray:
+        """``(m,)`` noise level of every point in the current data term (``sigma1 = scale sigma``
+        of the robust sensor, the given sigma of Gaussian springs)."""
+        if self.model is None:
+            return self.s.copy()
+        used = self.s if self.use_all else self.s[self.sub]
+        return float(np.median(np.asarray(self.model.sigma1) / used)) * self.s
+
+    def use_rays(self, toward, reach) -> None:
+        """From now on attach every point where its sensor ray crosses the surface (``None``:
+        at its closest point again)."""
+        self.toward, self.reach = toward, None if reach is None else float(reach)
 
     def finish_adapting(self) -> None:
         """From now on: every point, and one more estimate of the sensor model, then fixed."""
@@ -236,14 +266,17 @@ class _DataModel:
         slippery = self.measurement == "slippery" and self.use_all
         if self.outliers == "off":
             if slippery:
+                self.last = None
                 return self._slippery(mesh, N, P, s, None)
             att = self.attach(mesh, P)
+            self.last = (mesh, att) if self.use_all else None
             make = spring_terms if self.kind == "spring" else point_to_plane_terms
             meas = make(mesh, P, s, att, N)
             return _scaled(meas, wt), wt * meas.energy(), None
         from .robust import ContaminatedGaussian, estimate_parameters, robust_terms
 
         att = self.attach(mesh, P)
+        self.last = (mesh, att) if self.use_all else None
         d = P - att.points
         r = np.linalg.norm(d, axis=1) if self.kind == "spring" else np.abs(np.einsum("mj,mj->m", att.normals, d))
         if not self.frozen or self.model is None:
@@ -257,6 +290,7 @@ class _DataModel:
             else:
                 self.model = ContaminatedGaussian(s * self.lo, epsilon=float(self.outliers))
         if slippery:
+            self.last = None
             return self._slippery(mesh, N, P, None, self.model)
         meas, st = robust_terms(mesh, P, self.model, att, N, kind=self.kind)
         return _scaled(meas, wt), wt * st.energy, st.responsibilities
@@ -355,10 +389,9 @@ def fit_surface(
         Sensor positions (used by ``template='auto'``).
     toward : (m, 3) float64, optional
         Direction from each point toward the sensor that measured it (e.g.
-        :meth:`surfkf.io.Frame.toward_sensor`; one array per scan with a list of scans).  Then
-        the closest-point iterations are followed by up to :data:`RAY_ITERATIONS` steps with
-        every point attached where its ray crosses the surface (see Notes); ignored by
-        ``measurement='slippery'``.
+        :meth:`surfkf.io.Frame.toward_sensor`; one array per scan with a list of scans).  Once the
+        adaptation ends, every point is attached where its ray crosses the surface (up to
+        :data:`RAY_ITERATIONS` steps, see Notes); ignored by ``measurement='slippery'``.
     max_iterations : int
     max_adapt : int
         Iterations of the adaptation phase at most (see Notes).
@@ -393,17 +426,23 @@ def fit_surface(
     is the posterior one (no re-attachment after the last step).  The older test on the true
     energy at the re-attached surface still applies.
 
-    With ``toward``, Gauss-Newton steps on the ray-consistent residuals follow
+    With ``toward``, Gauss-Newton steps on the ray-consistent residuals replace the
+    majorize-minimize iterations once the objective is fixed
     (:meth:`surfkf.surface.TriMesh.ray_points`: a range sensor errs along its rays; closest
     points put every convex part ``kappa (e sin theta)^2 / 2`` too far out, 0.1-0.4 mm at 2 mm
-    noise on the benchmark objects), with the frozen sensor model and prior; points whose ray
-    does not cross the surface within :data:`RAY_REACH_EDGES` edges (or :data:`RAY_REACH_SIGMAS`
-    noise levels) keep their closest point.
-    If the steps neither settle (a step below ``STEP_TOL`` edges) nor contract
-    (:data:`RAY_CONTRACTION`), the closest-point fit is kept (``settings['ray_kept'] = False``;
-    ``settings['ray_steps']`` counts the steps taken and kept).  These steps change the objective, so they are not part of
-    ``energy`` (their statistics are in ``iterations`` with ``phase='ray'``); ``system`` is then
-    the one at the final ray attachments.
+    noise on the benchmark objects), with the sensor model estimated once from the ray residuals
+    and the prior of the adaptation; points whose ray does not cross the surface within
+    :data:`RAY_REACH_EDGES` edges (or :data:`RAY_REACH_SIGMAS` noise levels) keep their closest
+    point.  They go on while every step is at most :data:`RAY_CONTRACTION` of the one before,
+    until one is below ``STEP_TOL`` edges (settled: not taken, ``converged``), at most
+    :data:`RAY_ITERATIONS`.  If they do not settle so (a template still far from the data), the
+    closest-point iterations run from the adapted surface as without ``toward``, and then at
+    most :data:`RAY_CORRECTION_ITERATIONS` ray steps as a correction, kept if they settle or the last is
+    at most :data:`RAY_CONTRACTION` of the first (``settings['ray_kept']``; otherwise the
+    closest-point fit stands; ``settings['ray_steps']`` counts the steps taken and kept).  The
+    ray steps' objective is not the closest-point one, so they are not part of ``energy``
+    (their statistics are in ``iterations`` with ``phase='ray'``); ``system`` is then the one at
+    the final ray attachments.
     """
     if isinstance(points, (list, tuple)) and len(points) and np.ndim(points[0]) == 2:
         arrays = [as_points(p, f"points[{i}]") for i, p in enumerate(points)]
@@ -446,80 +485,97 @@ def fit_surface(
         return solver.solve(b, rtol=tol)
 
     edge = tmpl.mean_edge_length
+    rays = U is not None and measurement != "slippery" and max_iterations > 0
     frozen_at = None
     lam = None
-    step_rms = np.inf
-    for it in range(max_iterations + 1):
-        t0 = time.perf_counter()
-        N = mesh.vertex_normals
-        meas, E_data, inlier = data.terms(mesh, N)
-        if frozen_at is None:
-            # The prior weight follows the *effective* data information (robust stiffnesses),
-            # so down-weighting suspect points never lets the prior shrink the surface.
-            rows = 3 if data.kind == "spring" else 1
-            lam = smoothness_weight(meas.Rinv.sum() / rows / mesh.face_areas.sum(), ell, prior)
-        else:
-            data.frozen = True  # the sensor model of the first MM iteration stays fixed
-        Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
-        Ad, bd = meas.normal_equations()
-        E = Ep + E_data
-        if it == 0:
-            result.energy.append(E)
-        else:
-            # The true energy at the new surface, re-attached; from frozen_at on all energies
-            # belong to one objective, so the decrease is a convergence test.
-            E_prev = result.energy[-2] if frozen_at is not None and it > frozen_at else None
-            result.energy[-1] = E
-            if E_prev is not None and (E_prev - E) / max(abs(E_prev), 1e-300) < tol and step_rms < STEP_TOL * edge:
-                result.converged = True
+
+    def closest_point_iterations(mesh, it0: int, until_frozen: bool):
+        """Adaptation, then majorize-minimize steps, from loop iteration ``it0``.
+
+        Returns the surface and the ``(Ap, Ad)`` of its last evaluation, and whether the loop
+        stopped where the objective froze (``until_frozen``; that system is then stale).
+        """
+        nonlocal frozen_at, lam
+        step_rms = np.inf
+        Ap = Ad = None
+        for it in range(it0, max_iterations + 1):
+            t0 = time.perf_counter()
+            N = mesh.vertex_normals
+            meas, E_data, inlier = data.terms(mesh, N)
+            if frozen_at is None:
+                # The prior weight follows the *effective* data information (robust stiffnesses),
+                # so down-weighting suspect points never lets the prior shrink the surface.
+                rows = 3 if data.kind == "spring" else 1
+                lam = smoothness_weight(meas.Rinv.sum() / rows / mesh.face_areas.sum(), ell, prior)
+            else:
+                data.frozen = True  # the sensor model of the first MM iteration stays fixed
+            Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
+            Ad, bd = meas.normal_equations()
+            E = Ep + E_data
+            if it == 0:
+                result.energy.append(E)
+            else:
+                # The true energy at the new surface, re-attached; from frozen_at on all energies
+                # belong to one objective, so the decrease is a convergence test.
+                E_prev = result.energy[-2] if frozen_at is not None and it > frozen_at else None
+                result.energy[-1] = E
+                if E_prev is not None and (E_prev - E) / max(abs(E_prev), 1e-300) < tol and step_rms < STEP_TOL * edge:
+                    result.converged = True
+                    break
+            if it == max_iterations:
                 break
-        if it == max_iterations:
-            break
-        A = _with_floor(Ap + Ad)
-        b = bp + bd
-        # Any CG iterate lowers the quadratic majorizer (CG minimizes it over growing Krylov
-        # spaces from 0), so a loose tolerance while adapting costs no monotonicity.
-        delta, info = solve(A, b, max(rtol, ADAPT_RTOL) if frozen_at is None else rtol)
-        # Majorizer value after the step (exact: the offset energy is quadratic).
-        E_new = E - float(b @ delta) + 0.5 * float(delta @ (A @ delta))
-        step_rms = float(np.sqrt(np.mean(delta**2)))
-        stats = dict(
-            iteration=it, energy=E, energy_bound=E_new, residual_rms=float(np.sqrt(np.mean(meas.r**2))),
-            step_rms=step_rms, solver_iterations=info.iterations, solver_method=info.method,
-            lam=lam, phase="adapt" if frozen_at is None else "mm", seconds=time.perf_counter() - t0,
-        )
-        if frozen_at is not None and _settled(step_rms, E, E_new, edge, tol, info.converged):
-            # The majorizer touches the energy here and its minimizer is within the tolerance:
-            # the surface is stationary.  The step is not taken, so the system above is the
-            # posterior one at the returned surface (no re-attachment to evaluate it).
-            stats["step_taken"] = False
+            A = _with_floor(Ap + Ad)
+            b = bp + bd
+            # Any CG iterate lowers the quadratic majorizer (CG minimizes it over growing Krylov
+            # spaces from 0), so a loose tolerance while adapting costs no monotonicity.
+            delta, info = solve(A, b, max(rtol, ADAPT_RTOL) if frozen_at is None else rtol)
+            # Majorizer value after the step (exact: the offset energy is quadratic).
+            E_new = E - float(b @ delta) + 0.5 * float(delta @ (A @ delta))
+            step_rms = float(np.sqrt(np.mean(delta**2)))
+            stats = dict(
+                iteration=len(result.iterations), energy=E, energy_bound=E_new,
+                residual_rms=float(np.sqrt(np.mean(meas.r**2))), step_rms=step_rms,
+                solver_iterations=info.iterations, solver_method=info.method,
+                lam=lam, phase="adapt" if frozen_at is None else "mm", seconds=time.perf_counter() - t0,
+            )
+            if frozen_at is not None and _settled(step_rms, E, E_new, edge, tol, info.converged):
+                # The majorizer touches the energy here and its minimizer is within the tolerance:
+                # the surface is stationary.  The step is not taken, so the system above is the
+                # posterior one at the returned surface (no re-attachment to evaluate it).
+                stats["step_taken"] = False
+                result.iterations.append(stats)
+                result.converged = True
+                if callback is not None:
+                    callback(stats["iteration"], mesh, stats)
+                break
+            mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
+            if inlier is not None:
+                stats["inlier_fraction"] = float(np.mean(inlier > 0.5))
+                stats["sigma1"] = float(np.median(data.model.sigma1))
+                stats["epsilon"] = float(data.model.epsilon)
             result.iterations.append(stats)
-            result.converged = True
+            result.energy.append(E_new)
             if callback is not None:
-                callback(it, mesh, stats)
-            break
-        mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
-        if inlier is not None:
-            stats["inlier_fraction"] = float(np.mean(inlier > 0.5))
-            stats["sigma1"] = float(np.median(data.model.sigma1))
-            stats["epsilon"] = float(data.model.epsilon)
-        result.iterations.append(stats)
-        result.energy.append(E_new)
-        if callback is not None:
-            callback(it, mesh, stats)
-        if frozen_at is None:
-            data.advance(step_rms)
-            if (it >= WARMUP - 1 and data.annealed and step_rms < 0.1 * edge) or it + 1 >= max_adapt:
-                frozen_at = it + 1
-                data.finish_adapting()
-    if U is not None and measurement != "slippery" and max_iterations > 0:
-        if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed
-            data.finish_adapting()
-        data.frozen = True
-        data.use_rays(U, ray_reach(edge, s))
-        closest = (mesh, Ap, Ad)
-        steps, settled = [], False
-        for _ in range(RAY_ITERATIONS):
+                callback(stats["iteration"], mesh, stats)
+            if frozen_at is None:
+                data.advance(step_rms)
+                if (it >= WARMUP - 1 and data.annealed and step_rms < 0.1 * edge) or it + 1 >= max_adapt:
+                    frozen_at = it + 1
+                    data.finish_adapting()
+                    if until_frozen:
+                        return mesh, None, None, True
+        return mesh, Ap, Ad, False
+
+    def ray_iterations(mesh, each_contracts: bool, max_steps: int):
+        """Gauss-Newton steps on the ray attachments (sensor model and prior fixed).
+
+        Stops when settled (the converged step is below ``STEP_TOL`` edges: not taken, the
+        system is the one at ``mesh``) or, with ``each_contracts``, at the first step that is not
+        at most :data:`RAY_CONTRACTION` of the one before.  Returns the surface, its last
+        ``(Ap, Ad)`` (at ``mesh`` only when settled), the step sizes and whether it settled.
+        """
+        steps = []
+        for _ in range(max_steps):
             t0 = time.perf_counter()
             N = mesh.vertex_normals
             meas, E_data, inlier = data.terms(mesh, N)
@@ -532,35 +588,71 @@ def fit_surface(
                          residual_rms=float(np.sqrt(np.mean(meas.r**2))), step_rms=step_rms,
                          solver_iterations=info.iterations, solver_method=info.method, lam=lam, phase="ray",
                          seconds=time.perf_counter() - t0)
-            # Gauss-Newton: settled when the (converged) step is below the tolerance; it is then
-            # not taken and the system above is the final one
             settled = info.converged and step_rms < STEP_TOL * edge
-            if settled:
+            diverging = each_contracts and len(steps) > 1 and step_rms > RAY_CONTRACTION * steps[-2]
+            if settled or diverging:
                 stats["step_taken"] = False
             else:
                 mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
             result.iterations.append(stats)
             if callback is not None:
                 callback(stats["iteration"], mesh, stats)
-            if settled:
-                break
-        if not settled and len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
-            # Not contracting (4 views of 64 x 48 pixels, a 642-vertex sphere: 0.48 then
-            # 0.30 mm, tests/test_fit.py): the crossings are not a small correction there;
-            # keep the closest-point fit.
-            mesh, Ap, Ad = closest
-            result.settings["ray_steps"], result.settings["ray_kept"] = 0, False
+            if settled or diverging:
+                return mesh, Ap, Ad, steps, settled
+        return mesh, Ap, Ad, steps, False
+
+    def posterior_terms(mesh):
+        """``(Ap, Ad)`` at ``mesh`` with the current attachments and sensor model."""
+        N = mesh.vertex_normals
+        meas, _, _ = data.terms(mesh, N)
+        return offset_prior(K, mesh.V, N, lam)[0], meas.normal_equations()[0]
+
+    # With the sensors known, the rays replace the closest points as soon as the objective is
+    # fixed: both converge to the ray-consistent surface (measured on the benchmark scans: from
+    # the adapted surface one ray step of 77 um, then 1.5 um; closest points first took 2 MM
+    # iterations and 2 ray steps).  Where the ray steps from the adapted surface do not settle
+    # with every step contracting (a template still far from the data: coarse meshes, few
+    # views), the closest-point iterations converge first and the rays follow as a correction.
+    mesh, Ap, Ad, at_freeze = closest_point_iterations(mesh, 0, until_frozen=rays)
+    if rays:
+        adapted = mesh if at_freeze else (mesh, Ap, Ad)
+        if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed
+            data.finish_adapting()
+        data.frozen = True
+        data.use_rays(U, ray_reach(edge, s))
+        fast = ray_iterations(mesh, True, RAY_ITERATIONS)
+        if fast[4]:
+            mesh, Ap, Ad, steps, _ = fast
+            result.converged = True
+            result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - 1, True
         else:
-            if not settled:
-                # the posterior system at the final surface and ray attachments
-                N = mesh.vertex_normals
-                meas, _, _ = data.terms(mesh, N)
-                Ap, _, _ = offset_prior(K, mesh.V, N, lam)
-                Ad, _ = meas.normal_equations()
-            # steps taken; the surface and system are the ray-attached ones even with none taken
-            result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - int(settled), True
+            data.use_rays(None, None)  # closest points, with their own sensor model
+            data.frozen, data.model = False, None
+            if at_freeze:
+                mesh, Ap, Ad, _ = closest_point_iterations(adapted, frozen_at, until_frozen=False)
+            else:  # the iterations ran out while adapting: the adapted surface, as without rays
+                mesh, Ap, Ad = adapted
+            closest = (mesh, Ap, Ad)
+            data.frozen = True  # the closest-point fit's sensor model
+            data.use_rays(U, ray_reach(edge, s))
+            mesh, Ap, Ad, steps, settled = ray_iterations(mesh, False, RAY_CORRECTION_ITERATIONS)
+            if not settled and len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
+                # Not contracting (4 views of 64 x 48 pixels, a 642-vertex sphere: 0.48 then 0.30
+                # mm, tests/test_fit.py): the crossings are not a small correction there; keep
+                # the closest-point fit.
+                mesh, Ap, Ad = closest
+                result.settings["ray_steps"], result.settings["ray_kept"] = 0, False
+            else:
+                if not settled:  # the posterior system at the final surface and ray attachments
+                    Ap, Ad = posterior_terms(mesh)
+                result.converged = result.converged and settled
+                # steps taken; the surface and system are the ray-attached ones even with none taken
+                result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - int(settled), True
     # The posterior system at the final surface and attachments (the last evaluation above).
     result.system = (Ap + Ad).tocsr()
+    if data.last is not None and data.last[0] is mesh:
+        result.attachment = data.last[1]
+    result.data_sigma = data.noise_levels()
     result.settings["frozen_at"] = frozen_at
     result.settings["smoothing"] = ell
     result.settings["prior_weight"] = lam

@@ -333,7 +333,7 @@ def test_static_fit_two_sigma_coverage(measurement, seed):
     V, F, P, cams = _scans(sigma, seed, shape_seed=3, amplitude=0.3)
     pts = np.vstack(P)
     res = fit_surface(pts, sigma, _cli_template(P, cams, sigma, "fit"), measurement=measurement)
-    cal = calibrated_fit_variance(res, pts, sigma)
+    cal = calibrated_fit_variance(res, pts)
     c2, c1 = _coverage(res.V, res.F, V, F, cal.variance)
     assert LO_FIT <= c2 <= 0.975, c2
     assert 0.52 <= c1 <= 0.78, c1  # (ideal 0.683)
@@ -404,3 +404,27 @@ def test_noise_information_survives_a_checkpoint_and_old_checkpoints_assume_one_
     D = (old.kf.information_matrix() - old.kf.K_s).diagonal()
     np.testing.assert_allclose(old.noise_information, D, rtol=1e-12)
     assert np.all(old.noise_information >= 0) and old.noise_information.max() > 0
+
+
+def test_fit_calibration_measures_residuals_against_the_noise_the_system_was_built_with():
+    # Data twice as noisy as stated: the robust sensor's inlier scale grows to the real noise,
+    # A_d is built with it, and the calibrated noise level is relative to that (1, not 2):
+    # relative to the stated sigma the variance would count the extra noise twice (4x).
+    from surfkf.fit import fit_surface
+    from surfkf.uncertainty import coverage
+
+    rng = np.random.default_rng(21)
+    m, R, true, stated = 20000, 0.1, 2e-3, 1e-3
+    d = rng.standard_normal((m, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    P = d * (R + true * rng.standard_normal((m, 1)))
+    res = fit_surface(P, stated, "sphere", resolution=642)
+    assert np.median(res.data_sigma) == pytest.approx(true, rel=0.1)
+    e = np.linalg.norm(res.V, axis=1) - R
+    cal = calibrated_fit_variance(res, P)
+    assert cal.noise_scale == pytest.approx(1.0, abs=0.1)
+    assert 0.9 <= coverage(e, np.sqrt(cal.variance), 2.0) <= 0.98
+    assert 0.55 <= coverage(e, np.sqrt(cal.variance), 1.0) <= 0.8
+    stale = calibrated_fit_variance(res, P, stated)  # relative to the stated sigma: twice the spread
+    assert stale.noise_scale == pytest.approx(2.0, rel=0.1)
+    assert coverage(e, np.sqrt(stale.variance), 1.0) > 0.85

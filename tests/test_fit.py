@@ -163,6 +163,8 @@ def test_ray_attachments_are_unbiased_where_closest_points_are_not():
 
 
 def test_fit_along_sensor_rays_removes_the_curvature_bias():
+    from surfkf.fit import STEP_TOL
+
     P, U = ray_scans()
     T = TriMesh(*icosphere(4, 0.05))
     plain = fit_surface(P, 4e-3, T)
@@ -176,7 +178,17 @@ def test_fit_along_sensor_rays_removes_the_curvature_bias():
     assert r0 > 0.5 * (0.5 * 4e-3**2 * 0.5 / 0.05)  # kappa e^2 <sin^2 theta> / 2, <sin^2> ~ 1/2: measured 122 um
     assert abs(r1) < 0.1 * r0  # measured 0.4 um
     assert rays.settings["ray_steps"] >= 1 and rays.settings["ray_kept"] is True
-    assert rays.iterations[-1]["phase"] == "ray"
+    # The rays replace the closest points once the objective is fixed (no MM iteration), and the
+    # Gauss-Newton steps settle: the last one, below the tolerance, is not taken.
+    phases = [it["phase"] for it in rays.iterations]
+    assert "mm" not in phases and phases[-1] == "ray" and rays.converged
+    assert rays.iterations[-1]["step_taken"] is False
+    assert rays.iterations[-1]["step_rms"] < STEP_TOL * T.mean_edge_length
+    # the system's attachments (FitResult.attachment) are the crossings of the points' rays
+    d = P - rays.attachment.points
+    Uh = U / np.linalg.norm(U, axis=1, keepdims=True)
+    off_ray = np.linalg.norm(np.cross(d, Uh), axis=1)  # distance of the attachment from the ray
+    assert np.mean(off_ray < 1e-6) > 0.95  # float32 ray casting; residuals are ~4 mm
     assert plain.settings.get("ray_steps") is None
     with pytest.raises(InputError, match="toward"):
         fit_surface(P, 4e-3, T, toward=U[:-1])
@@ -187,8 +199,11 @@ def test_fit_along_sensor_rays_removes_the_curvature_bias():
 
 
 def test_ray_steps_that_do_not_contract_leave_the_closest_point_fit():
-    # 4 views of 64 x 48 pixels, a 642-vertex sphere: the crossings are no small correction there
-    # (ray steps 0.48 then 0.30 mm, neither below the tolerance), so the closest-point fit stands
+    # 4 views of 64 x 48 pixels, a 642-vertex sphere: the crossings are no small correction there.
+    # From the adapted surface the ray steps do not contract (2.0 then 1.5 mm), so the
+    # closest-point iterations converge first, exactly as without rays; the ray steps that follow
+    # do not contract either (0.48 then 0.30 mm), so the closest-point fit stands.
+    from surfkf.fit import RAY_CONTRACTION, RAY_CORRECTION_ITERATIONS
     from surfkf.shapes import blob
     from surfkf.simulate import Intrinsics, depth_scan_to_points, static_sequence
 
@@ -198,9 +213,14 @@ def test_ray_steps_that_do_not_contract_leave_the_closest_point_fit():
     U = [fr.camera.pose[:3, 3] - p for p, fr in zip(P, seq.frames)]
     plain = fit_surface(P, 1e-3, "sphere", resolution=642)
     kept = fit_surface(P, 1e-3, "sphere", resolution=642, toward=U)
-    rays = [it["step_rms"] for it in kept.iterations if it["phase"] == "ray"]
-    assert len(rays) == 2 and rays[1] > 0.5 * rays[0]  # they were tried, and did not contract
+    phases = [it["phase"] for it in kept.iterations]
+    first_mm = phases.index("mm")
+    fast = [it["step_rms"] for it in kept.iterations[:first_mm] if it["phase"] == "ray"]
+    late = [it["step_rms"] for it in kept.iterations[first_mm:] if it["phase"] == "ray"]
+    assert len(fast) == 2 and fast[1] > RAY_CONTRACTION * fast[0]  # from the adapted surface
+    assert len(late) == RAY_CORRECTION_ITERATIONS and late[-1] > RAY_CONTRACTION * late[0]  # after the MM fit
     assert kept.settings["ray_steps"] == 0 and kept.settings["ray_kept"] is False
+    assert kept.converged
     np.testing.assert_array_equal(kept.V, plain.V)
     assert abs(kept.system - plain.system).max() == 0.0
 
@@ -222,3 +242,8 @@ def test_converged_fit_returns_the_posterior_system_at_its_own_surface():
     Ad, _ = spring_terms(mesh, P, np.full(P.shape[0], 5e-4), mesh.closest_points(P), N).normal_equations()
     A = (Ap + Ad).tocsr()
     assert abs(res.system - A).max() <= 1e-9 * abs(A).max()
+    # ... and the attachments it was assembled with are the returned surface's closest points
+    ref = mesh.closest_points(P)
+    np.testing.assert_array_equal(res.attachment.face, ref.face)
+    assert np.abs(res.attachment.points - ref.points).max() < 1e-12
+    np.testing.assert_array_equal(res.data_sigma, np.full(P.shape[0], 5e-4))  # Gaussian springs
