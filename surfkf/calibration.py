@@ -588,7 +588,11 @@ def calibrated_fit_variance(result, points, sigma=None, **options) -> Calibrated
     Ad = (A - Ap).tocsr()
     Ad.data[np.abs(Ad.data) < 1e-13 * np.abs(A.data).max()] = 0.0
     Ad.eliminate_zeros()
-    r, faces = _normal_residuals(points, mesh, result.attachment)
+    from .fit import points_digest
+
+    P = as_points(points)
+    same = result.attachment is not None and result.points_digest == points_digest(P)
+    r, faces = _normal_residuals(P, mesh, result.attachment if same else None)
     if sigma is None:
         if result.data_sigma is None:
             raise InputError("sigma: the result has no data_sigma; pass the noise level its system was built with")

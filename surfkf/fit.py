@@ -84,7 +84,8 @@ class FitResult:
     template : TriMesh
         The template it started from.
     energy : list of float
-        Total energy (prior + data) after every iteration, starting with the template's.
+        Total energy (prior + data) after every adaptation and majorize-minimize iteration,
+        starting with the template's (the ray steps' objective is another: not in it).
     iterations : list of dict
         Per-iteration statistics (residual RMS, step RMS, solver iterations, seconds).
     settings : dict
@@ -98,13 +99,16 @@ class FitResult:
         term, eqs. 12, 31).
     attachment : surfkf.surface.Attachment or None
         Where every point was attached when ``system`` was assembled at ``mesh`` (closest points
-        or ray crossings); ``None`` where no single attachment exists (slippery springs) or the
-        last assembly used the adaptation's subsample.
+        or ray crossings), row ``i`` for point ``i`` as given; ``None`` where no single attachment
+        exists (slippery springs) or the last assembly used the adaptation's subsample.
     data_sigma : (m,) float64
         Noise level of every point in that data term: the given ``sigma`` times the robust
         sensor's inlier scale (eq. 35; 1 with ``outliers='off'``).  ``system``'s data part was
         built with it, so it is what residuals are measured against
         (:func:`surfkf.calibration.calibrated_fit_variance`).
+    points_digest : str or None
+        :func:`points_digest` of the fitted points (with ``attachment``): the attachment is
+        reused only for the same points in the same order.
     """
 
     mesh: TriMesh
@@ -116,6 +120,7 @@ class FitResult:
     system: sp.csr_matrix | None = None
     attachment: Attachment | None = None
     data_sigma: np.ndarray | None = None
+    points_digest: str | None = None
 
     def normal_variance(self, method: str = "auto", rng=0) -> np.ndarray:
         """Posterior variance ``(n,)`` of each vertex along its normal: ``diag(A^-1)`` (App. C).
@@ -312,6 +317,13 @@ class _DataModel:
         return meas, st.energy, 1.0 - st.outlier
 
 
+def points_digest(P) -> str:
+    """Digest of a point array as float64 (order and values): ties an attachment to its points."""
+    import hashlib
+
+    return hashlib.blake2b(np.ascontiguousarray(P, dtype=np.float64).tobytes(), digest_size=16).hexdigest()
+
+
 def _settled(step_rms: float, E: float, E_bound: float, edge: float, tol: float, solved: bool) -> bool:
     """Majorize-minimize stopping rule: the majorizer's minimizer (``solved``: the solve
     converged, so the step is that minimizer, not a breakdown's zero) is within ``STEP_TOL``
@@ -436,7 +448,8 @@ def fit_surface(
     point.  They go on while every step is at most :data:`RAY_CONTRACTION` of the one before,
     until one is below ``STEP_TOL`` edges (settled: not taken, ``converged``), at most
     :data:`RAY_ITERATIONS`.  If they do not settle so (a template still far from the data), the
-    closest-point iterations run from the adapted surface as without ``toward``, and then at
+    closest-point iterations run from the adapted surface as without ``toward`` (as they do
+    when the iterations run out while adapting), and then at
     most :data:`RAY_CORRECTION_ITERATIONS` ray steps as a correction, kept if they settle or the last is
     at most :data:`RAY_CONTRACTION` of the first (``settings['ray_kept']``; otherwise the
     closest-point fit stands; ``settings['ray_steps']`` counts the steps taken and kept).  The
@@ -608,39 +621,42 @@ def fit_surface(
         return offset_prior(K, mesh.V, N, lam)[0], meas.normal_equations()[0]
 
     # With the sensors known, the rays replace the closest points as soon as the objective is
-    # fixed: both converge to the ray-consistent surface (measured on the benchmark scans: from
-    # the adapted surface one ray step of 77 um, then 1.5 um; closest points first took 2 MM
-    # iterations and 2 ray steps).  Where the ray steps from the adapted surface do not settle
-    # with every step contracting (a template still far from the data: coarse meshes, few
-    # views), the closest-point iterations converge first and the rays follow as a correction.
+    # fixed (measured on the benchmark scans: from the adapted surface one ray step of 77 um,
+    # then 1.5 um; closest points first took 2 MM iterations and 2 ray steps to the same chamfer).
+    # The sensor model then comes from the ray residuals (along the rays: the range noise itself),
+    # in the fallback from the closest-point ones.  Where the ray steps from the adapted surface
+    # do not settle with every step contracting (a template still far from the data: coarse
+    # meshes, few views), or the adaptation did not finish, the closest-point iterations converge
+    # first and the rays follow as a correction.
     mesh, Ap, Ad, at_freeze = closest_point_iterations(mesh, 0, until_frozen=rays)
+    data_sigma = None
     if rays:
-        adapted = mesh if at_freeze else (mesh, Ap, Ad)
-        if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed
-            data.finish_adapting()
-        data.frozen = True
-        data.use_rays(U, ray_reach(edge, s))
-        fast = ray_iterations(mesh, True, RAY_ITERATIONS)
-        if fast[4]:
-            mesh, Ap, Ad, steps, _ = fast
-            result.converged = True
-            result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - 1, True
-        else:
-            data.use_rays(None, None)  # closest points, with their own sensor model
-            data.frozen, data.model = False, None
-            if at_freeze:
+        if at_freeze:
+            adapted = mesh
+            data.frozen = True
+            data.use_rays(U, ray_reach(edge, s))
+            fast = ray_iterations(mesh, True, RAY_ITERATIONS)
+            if fast[4]:
+                mesh, Ap, Ad, steps, _ = fast
+                result.converged = True
+                result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - 1, True
+            else:
+                data.use_rays(None, None)  # closest points, with their own sensor model
+                data.frozen, data.model = False, None
                 mesh, Ap, Ad, _ = closest_point_iterations(adapted, frozen_at, until_frozen=False)
-            else:  # the iterations ran out while adapting: the adapted surface, as without rays
-                mesh, Ap, Ad = adapted
-            closest = (mesh, Ap, Ad)
-            data.frozen = True  # the closest-point fit's sensor model
+        if "ray_kept" not in result.settings:
+            # The correction: from the closest-point fit (or the surface where the iterations ran out).
+            closest = (mesh, Ap, Ad, data.noise_levels(), data.last)
+            if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed
+                data.finish_adapting()
+            data.frozen = True
             data.use_rays(U, ray_reach(edge, s))
             mesh, Ap, Ad, steps, settled = ray_iterations(mesh, False, RAY_CORRECTION_ITERATIONS)
             if not settled and len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
                 # Not contracting (4 views of 64 x 48 pixels, a 642-vertex sphere: 0.48 then 0.30
                 # mm, tests/test_fit.py): the crossings are not a small correction there; keep
-                # the closest-point fit.
-                mesh, Ap, Ad = closest
+                # the closest-point fit, with its sensor model and attachments.
+                mesh, Ap, Ad, data_sigma, data.last = closest
                 result.settings["ray_steps"], result.settings["ray_kept"] = 0, False
             else:
                 if not settled:  # the posterior system at the final surface and ray attachments
@@ -652,7 +668,8 @@ def fit_surface(
     result.system = (Ap + Ad).tocsr()
     if data.last is not None and data.last[0] is mesh:
         result.attachment = data.last[1]
-    result.data_sigma = data.noise_levels()
+        result.points_digest = points_digest(P)
+    result.data_sigma = data.noise_levels() if data_sigma is None else data_sigma
     result.settings["frozen_at"] = frozen_at
     result.settings["smoothing"] = ell
     result.settings["prior_weight"] = lam

@@ -425,6 +425,10 @@ def test_fit_calibration_measures_residuals_against_the_noise_the_system_was_bui
     assert cal.noise_scale == pytest.approx(1.0, abs=0.1)
     assert 0.9 <= coverage(e, np.sqrt(cal.variance), 2.0) <= 0.98
     assert 0.55 <= coverage(e, np.sqrt(cal.variance), 1.0) <= 0.8
+    # the attachments are tied to the points in their order: permuted, they are queried afresh
+    perm = np.random.default_rng(0).permutation(m)
+    again = calibrated_fit_variance(res, P[perm])
+    assert again.noise_scale == pytest.approx(cal.noise_scale, rel=1e-3)
     stale = calibrated_fit_variance(res, P, stated)  # relative to the stated sigma: twice the spread
     assert stale.noise_scale == pytest.approx(2.0, rel=0.1)
     assert coverage(e, np.sqrt(stale.variance), 1.0) > 0.85

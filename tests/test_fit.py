@@ -184,6 +184,9 @@ def test_fit_along_sensor_rays_removes_the_curvature_bias():
     assert "mm" not in phases and phases[-1] == "ray" and rays.converged
     assert rays.iterations[-1]["step_taken"] is False
     assert rays.iterations[-1]["step_rms"] < STEP_TOL * T.mean_edge_length
+    # iterations that run out while adapting are not converged, with or without rays
+    short = fit_surface(P, 4e-3, TriMesh(*icosphere(3, 0.075)), toward=U, max_iterations=1)  # 25 mm away
+    assert short.settings["frozen_at"] is None and not short.converged
     # the system's attachments (FitResult.attachment) are the crossings of the points' rays
     d = P - rays.attachment.points
     Uh = U / np.linalg.norm(U, axis=1, keepdims=True)
