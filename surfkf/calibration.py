@@ -538,8 +538,9 @@ def _assemble(noise, V, F, discretization, pull, post, s, gamma, frac, unobserve
     return CalibratedVariance(noise + bias * bias, noise, bias, b * b, pull, post, s, gamma, frac)
 
 
-def _normal_residuals(points, mesh, attachment=None):
-    """Distance of each point from ``mesh`` (a TriMesh) along the normal, and its triangle.
+def _normal_residuals(P, mesh, attachment=None):
+    """Distance of each point of ``P`` (validated, ``(m, 3)``) from ``mesh`` (a TriMesh) along
+    the normal, and its triangle.
 
     Unsigned: the noise level uses only ``r^2``.  With the ``attachment`` the system was
     assembled with (:attr:`surfkf.fit.FitResult.attachment`), the distance from the attached
@@ -549,8 +550,7 @@ def _normal_residuals(points, mesh, attachment=None):
     half the cost of the exact :func:`surfkf.metrics.closest_points`, which re-checks every
     point near an edge.
     """
-    P = as_points(points)
-    if attachment is not None and len(attachment) == P.shape[0]:
+    if attachment is not None:  # the caller checked that it belongs to these points
         r = np.abs(np.einsum("ij,ij->i", attachment.normals, P - attachment.points))
         return r, attachment.face
     att = mesh.closest_points(P)

@@ -121,8 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--report", metavar="REPORT.json", default=None, help="also write fit statistics as JSON")
     pf.add_argument("--max-iterations", type=int, default=60)
     pf.add_argument("--association", choices=("projective", "closest"), default="projective",
-                    help="projective: points of frames whose sensor position is known finish with steps "
-                         "attached where their rays cross the surface (unbiased for along-ray noise); closest: "
+                    help="projective: once the fit has adapted, points of frames whose sensor position is known "
+                         "attach where their rays cross the surface (unbiased for along-ray noise); closest: "
                          "closest points only [default: projective]")
     pf.add_argument("--no-variance", action="store_true", help="skip the per-vertex variance")
     kind = pf.add_mutually_exclusive_group()

@@ -448,10 +448,10 @@ def fit_surface(
     point.  They go on while every step is at most :data:`RAY_CONTRACTION` of the one before,
     until one is below ``STEP_TOL`` edges (settled: not taken, ``converged``), at most
     :data:`RAY_ITERATIONS`.  If they do not settle so (a template still far from the data), the
-    closest-point iterations run from the adapted surface as without ``toward`` (as they do
-    when the iterations run out while adapting), and then at
-    most :data:`RAY_CORRECTION_ITERATIONS` ray steps as a correction, kept if they settle or the last is
-    at most :data:`RAY_CONTRACTION` of the first (``settings['ray_kept']``; otherwise the
+    closest-point iterations run from the adapted surface as without ``toward``; then (also when
+    the iterations ran out while adapting) at most :data:`RAY_CORRECTION_ITERATIONS` ray steps
+    follow as a correction, kept if they settle or the last is at most :data:`RAY_CONTRACTION` of
+    the first (``settings['ray_kept']``; otherwise the
     closest-point fit stands; ``settings['ray_steps']`` counts the steps taken and kept).  The
     ray steps' objective is not the closest-point one, so they are not part of ``energy``
     (their statistics are in ``iterations`` with ``phase='ray'``); ``system`` is then the one at
@@ -631,12 +631,14 @@ def fit_surface(
     mesh, Ap, Ad, at_freeze = closest_point_iterations(mesh, 0, until_frozen=rays)
     data_sigma = None
     if rays:
+        fast_settled = False
         if at_freeze:
             adapted = mesh
             data.frozen = True
             data.use_rays(U, ray_reach(edge, s))
             fast = ray_iterations(mesh, True, RAY_ITERATIONS)
-            if fast[4]:
+            fast_settled = fast[4]
+            if fast_settled:
                 mesh, Ap, Ad, steps, _ = fast
                 result.converged = True
                 result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - 1, True
@@ -644,7 +646,7 @@ def fit_surface(
                 data.use_rays(None, None)  # closest points, with their own sensor model
                 data.frozen, data.model = False, None
                 mesh, Ap, Ad, _ = closest_point_iterations(adapted, frozen_at, until_frozen=False)
-        if "ray_kept" not in result.settings:
+        if not fast_settled:
             # The correction: from the closest-point fit (or the surface where the iterations ran out).
             closest = (mesh, Ap, Ad, data.noise_levels(), data.last)
             if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed

@@ -412,7 +412,7 @@ def test_one_sided_scans_fit_and_fuse_on_a_plane_patch(tmp_path):
 
 
 def test_fit_association_rays_or_closest_points(tmp_path):
-    # posed point frames know their sensors: the fit finishes along the rays unless told not to
+    # posed point frames know their sensors: the fit attaches along the rays unless told not to
     from surfkf.shapes import blob
     from surfkf.simulate import Intrinsics, static_sequence, write_sequence
 

@@ -242,11 +242,11 @@ def test_converged_fit_returns_the_posterior_system_at_its_own_surface():
     mesh = res.mesh
     N = mesh.vertex_normals
     Ap, _, _ = offset_prior(prior_stiffness(res.template, "thin-plate"), mesh.V, N, res.settings["prior_weight"])
-    Ad, _ = spring_terms(mesh, P, np.full(P.shape[0], 5e-4), mesh.closest_points(P), N).normal_equations()
+    ref = mesh.closest_points(P)
+    Ad, _ = spring_terms(mesh, P, np.full(P.shape[0], 5e-4), ref, N).normal_equations()
     A = (Ap + Ad).tocsr()
     assert abs(res.system - A).max() <= 1e-9 * abs(A).max()
     # ... and the attachments it was assembled with are the returned surface's closest points
-    ref = mesh.closest_points(P)
     np.testing.assert_array_equal(res.attachment.face, ref.face)
     assert np.abs(res.attachment.points - ref.points).max() < 1e-12
     np.testing.assert_array_equal(res.data_sigma, np.full(P.shape[0], 5e-4))  # Gaussian springs
