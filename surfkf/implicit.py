@@ -45,8 +45,13 @@ TEMPLATE_SMOOTHING = 10
 
 #: Marching-cubes vertices per h^2 of surface (measured on spheres: 1.49).
 MC_VERTICES_PER_CELL_AREA = 1.5
-#: Grid cells across the data: by default (shape fidelity), and at most (for fine meshes).
-DEFAULT_CELLS, MAX_CELLS = 80, 128
+#: Grid cells across the data: at least (shape fidelity of coarse templates), and at most (for
+#: fine meshes).  Between them the wanted vertex count sets the grid (:func:`implicit_template`).
+#: Measured: 40 instead of a fixed 80-cell field resampled to the wanted count left every
+#: fitted and fused surface of ``scripts/bench_objects.py`` within 0.001 mm (docs/benchmarks.md).
+DEFAULT_CELLS, MAX_CELLS = 40, 128
+#: The coarse field that measures the surface's area for a template's grid (:func:`_surface_area`).
+AREA_SAMPLES, AREA_CELLS = 20000, 24
 
 #: With the data's noise ``sigma`` known, the screening springs are no stiffer than
 #: ``SCREENING_NOISE (h / sigma)^2`` (see :func:`indicator_field`).  Measured on the thin slab of
@@ -86,16 +91,42 @@ class IndicatorField:
         coeffs = self._coeffs(order)
         return map_coordinates(coeffs, c, order=order, mode="nearest", prefilter=False)
 
-    def gradient(self, X, order: int = 3) -> np.ndarray:
-        """Central-difference gradient ``(m, 3)`` of the interpolated field at ``X``."""
+    def gradient(self, X) -> np.ndarray:
+        """Gradient ``(m, 3)`` of the cubic interpolant at ``X`` (see :meth:`value_and_gradient`)."""
+        return self.value_and_gradient(X)[1]
+
+    def value_and_gradient(self, X):
+        """Value ``(m,)`` and exact gradient ``(m, 3)`` of the cubic B-spline interpolant at ``X``.
+
+        Both from the same 4 x 4 x 4 coefficients per point, contracted with the cubic B-spline
+        weights and their derivatives; outside the grid the coefficients extend by their nearest
+        value, as in :meth:`__call__`.  A third of the cost of central differences (six cubic
+        interpolations) and exact.
+        """
         X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
-        d = 0.25 * self.spacing
-        G = np.empty_like(X)
+        C = self._coeffs(3)
+        c = (X - self.origin) / self.spacing
+        i0 = np.floor(c).astype(np.int64)
+        t = c - i0
+        taps = np.arange(-1, 3)
+        W, D, idx = [], [], []
         for k in range(3):
-            e = np.zeros(3)
-            e[k] = d
-            G[:, k] = (self(X + e, order) - self(X - e, order)) / (2 * d)
-        return G
+            tk = t[:, k : k + 1]
+            W.append(np.hstack([(1 - tk) ** 3, 3 * tk**3 - 6 * tk**2 + 4, -3 * tk**3 + 3 * tk**2 + 3 * tk + 1, tk**3]) / 6)
+            D.append(np.hstack([-((1 - tk) ** 2), 3 * tk**2 - 4 * tk, -3 * tk**2 + 2 * tk + 1, tk**2]) / 2)
+            idx.append(np.clip(i0[:, k : k + 1] + taps, 0, C.shape[k] - 1))
+        n1, n2 = C.shape[1], C.shape[2]
+        flat = (idx[0][:, :, None, None] * n1 + idx[1][:, None, :, None]) * n2 + idx[2][:, None, None, :]
+        g = C.ravel()[flat]  # (m, 4, 4, 4)
+        a = np.einsum("mabc,mc->mab", g, W[2])
+        az = np.einsum("mabc,mc->mab", g, D[2])
+        b = np.einsum("mab,mb->ma", a, W[1])
+        by = np.einsum("mab,mb->ma", a, D[1])
+        bz = np.einsum("mab,mb->ma", az, W[1])
+        value = np.einsum("ma,ma->m", b, W[0])
+        G = np.stack([np.einsum("ma,ma->m", b, D[0]), np.einsum("ma,ma->m", by, W[0]),
+                      np.einsum("ma,ma->m", bz, W[0])], axis=1) / self.spacing
+        return value, G
 
     def _coeffs(self, order: int) -> np.ndarray:
         cache = self.__dict__.setdefault("_cache", {})
@@ -409,15 +440,15 @@ def _relax(V, F, field: IndicatorField, iterations: int) -> np.ndarray:
     Adj, deg = _adjacency(F, V.shape[0])
     V = V.copy()
     for it in range(iterations + 1):
-        # Two chord-Newton steps onto f = iso along the field's gradient, evaluated once: a
-        # gradient costs six cubic interpolations, a value one; each step is capped at a cell,
-        # over which the gradient's direction hardly changes.
-        gv = field.gradient(V)
+        # Two chord-Newton steps onto f = iso along the field's gradient, evaluated once (with
+        # the first value): a gradient costs three values; each step is capped at a cell, over
+        # which the gradient's direction hardly changes.
+        fv, gv = field.value_and_gradient(V)
         g2 = np.einsum("ij,ij->i", gv, gv)
         inv = 1.0 / np.where(g2 > 0, g2, np.inf)
         cap = field.spacing / np.sqrt(np.maximum(g2, 1e-300))
-        for _ in range(2):
-            step = np.clip((field(V) - field.iso) * inv, -cap, cap)
+        for j in range(2):
+            step = np.clip(((fv if j == 0 else field(V)) - field.iso) * inv, -cap, cap)
             V -= step[:, None] * gv
         if it == iterations:
             break
@@ -475,6 +506,22 @@ def level_set_mesh(field: IndicatorField, target_vertices: int | None = None, *,
     return V, F
 
 
+def _surface_area(P, N, a, options, *, samples: int = AREA_SAMPLES, cells: int = AREA_CELLS) -> float:
+    """Area of the level set of a coarse field through at most ``samples`` of the points.
+
+    Only the vertex count of the template depends on it: measured on the synthetic benchmark
+    scans, 16 to 128 cells give areas within 0.8 % of each other (the points' own k-NN areas
+    overestimate it by 18 %: noise and the scan lattice).
+    """
+    from .surface import TriMesh
+
+    step = max(int(np.ceil(P.shape[0] / int(samples))), 1)
+    # every step-th point stands for step points' area (the splatted normal field keeps its integral)
+    field = indicator_field(P[::step], N[::step], cells=cells, areas=a[::step] * step, **options)
+    V, F = level_set_mesh(field, None, relax=0)
+    return float(TriMesh(V, F).face_areas.sum())
+
+
 def implicit_template(points, normals, target_vertices: int | None = None, *, edge_length: float | None = None,
                       smooth: int = TEMPLATE_SMOOTHING, **options):
     """Closed, outward-oriented template ``TriMesh`` through oriented points.
@@ -494,28 +541,32 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
         (the level set follows the noisy points at the grid scale) would be kept instead of
         averaged away by the data.
     **options
-        Passed to :func:`indicator_field` (e.g. ``sigma``, the points' noise).
+        Passed to :func:`indicator_field` (e.g. ``sigma``, the points' noise).  With a vertex
+        count or edge length, ``cells`` is the *fewest* grid cells across the data (default
+        :data:`DEFAULT_CELLS`): the field is solved once, on the grid whose marching cubes give
+        the wanted count (finer than ``cells`` when needed, down to twice the point spacing).
     """
     from .surface import TriMesh
 
-    # once: both fields and the spacing floor below use the valid samples and their areas
+    # once: the field and the spacing floor below use the valid samples and their areas
     P, N, a = _oriented_samples(points, normals, options.pop("areas", None))
     cells = options.pop("cells", DEFAULT_CELLS)
-    field = indicator_field(P, N, cells=cells, areas=a, **options)
-    if (edge_length is not None or target_vertices is not None) and "spacing" not in options:
-        # A fine mesh may need a finer grid than the default: marching cubes gives about
-        # MC_VERTICES_PER_CELL_AREA vertices per h^2 of surface (area from this first field).
-        V, F = level_set_mesh(field, None, relax=0)
-        area = TriMesh(V, F).face_areas.sum()
+    if (edge_length is None and target_vertices is None) or "spacing" in options:
+        field = indicator_field(P, N, cells=cells, areas=a, **options)
+    else:
+        # Marching cubes gives about MC_VERTICES_PER_CELL_AREA vertices per h^2 of surface, so
+        # the wanted vertex count sets the grid: one solve at that spacing, not a finer field
+        # resampled (same fitted surfaces, half the template's time; benchmarks.md).
+        area = _surface_area(P, N, a, options)
         if edge_length is not None:
             # An equilateral mesh of area A and edge e has about 2 A / (sqrt(3) e^2) vertices.
             target_vertices = max(int(2.0 * area / (np.sqrt(3.0) * as_positive(edge_length, "edge_length") ** 2)), 12)
         extent = float(np.ptp(P, axis=0).max())
         h = np.sqrt(MC_VERTICES_PER_CELL_AREA * area / max(int(target_vertices), 12))
-        # Never finer than twice the point spacing (every cell near the surface must hold samples).
-        h = max(h, extent / MAX_CELLS, 2.0 * float(np.sqrt(np.median(a))))
-        if h < 0.9 * field.spacing:
-            field = indicator_field(P, N, spacing=float(h), areas=a, **options)
+        # At least `cells` across (shape fidelity of coarse meshes), at most MAX_CELLS, and never
+        # finer than twice the point spacing (every cell near the surface must hold samples).
+        h = max(min(h, extent / int(cells)), extent / MAX_CELLS, 2.0 * float(np.sqrt(np.median(a))))
+        field = indicator_field(P, N, spacing=float(h), areas=a, **options)
     V, F = level_set_mesh(field, target_vertices)
     if smooth:
         V = taubin_smooth(V, F, int(smooth))

@@ -6,7 +6,7 @@ import scipy.sparse as sp
 
 from surfkf.errors import InputError
 from surfkf.grid_energy import membrane_energy_grid
-from surfkf.implicit import (edge_differences, implicit_template, indicator_field, level_set_mesh, point_areas,
+from surfkf.implicit import (_surface_area, edge_differences, implicit_template, indicator_field, level_set_mesh, point_areas,
                              splat_normals, taubin_smooth)
 from surfkf.metrics import is_closed
 from surfkf.shapes import icosphere
@@ -130,6 +130,20 @@ def test_implicit_template_on_a_sphere_scan_and_bad_input():
         indicator_field(P, N[:10])
     with pytest.raises(InputError, match="at least 16"):
         indicator_field(P[:5], N[:5])
+
+
+def test_surface_area_of_a_coarse_field_and_the_grid_it_sets():
+    rng = np.random.default_rng(8)
+    P, N = _sphere_samples(30000, 0.1, np.zeros(3), rng, 0.0005)
+    a = point_areas(P)
+    exact = 4.0 * np.pi * 0.1**2
+    # all points, and every second one standing for two (more points than the samples)
+    for samples in (50000, 15000):
+        assert abs(_surface_area(P, N, a, {}, samples=samples) / exact - 1.0) < 0.03
+    # the grid follows the wanted count, not `cells` (a floor): 4x the vertices, half the spacing
+    n1 = implicit_template(P, N, 1500, cells=8).n_vertices
+    n4 = implicit_template(P, N, 6000, cells=8).n_vertices
+    assert 0.8 * 1500 < n1 < 1.2 * 1500 and 0.8 * 6000 < n4 < 1.2 * 6000
 
 
 def test_indicator_field_takes_precomputed_areas():
