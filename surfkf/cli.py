@@ -185,8 +185,8 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution, sigma=
     """``auto``/``implicit`` templates for fit: normals oriented per scan (toward its sensor)."""
     import numpy as np
 
-    from .fit import isolated_points
     from .fuse_cli import PREVIEW_POINTS
+    from .implicit import dense_samples
     from .normals import scan_normals, subsample_scans
     from .templates import _target_vertices, implicit_or_sphere, template_kind
 
@@ -201,8 +201,8 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution, sigma=
     scans = subsample_scans(list(zip(clouds, frames)), PREVIEW_POINTS)
     P = np.vstack([p for p, _ in scans])
     N = np.vstack(scan_normals(scans))
-    keep = ~isolated_points(P)  # stray returns would add blobs to the implicit field
-    _, T, problem = implicit_or_sphere(kind_in, P[keep], N[keep], resolution=resolution, sigma=sigma)
+    keep, areas = dense_samples(P)  # stray returns would add blobs to the implicit field
+    _, T, problem = implicit_or_sphere(kind_in, P[keep], N[keep], resolution=resolution, sigma=sigma, areas=areas)
     if problem:
         print(f"surfkf: warning: the implicit template failed ({problem}); using a sphere", file=sys.stderr)
     return T

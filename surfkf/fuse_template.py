@@ -66,7 +66,8 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
     warnings : list of str
         What the user should be told (fallbacks, flipped faces).
     """
-    from .fit import fit_surface, isolated_points
+    from .fit import fit_surface
+    from .implicit import dense_samples
     from .mesh_energy import enclosed_volume
     from .metrics import is_closed
     from .templates import implicit_or_sphere, make_template, template_kind
@@ -74,14 +75,15 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
     P0 = np.asarray(points, dtype=np.float64)
     N0 = normals
     warnings: list = []
+    areas = None
     if N0 is not None:
-        keep = ~isolated_points(P0)  # stray returns would add blobs to the implicit field
+        keep, areas = dense_samples(P0)  # stray returns would add blobs to the implicit field
         P0, N0 = P0[keep], np.asarray(N0)[keep]
         if np.ndim(sigma):
             sigma = np.asarray(sigma)[keep]
     kind = template_kind(template, P0, origins, N0 is not None)
     if kind == "implicit":
-        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution, sigma=sigma)
+        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution, sigma=sigma, areas=areas)
         if problem:
             warnings.append(f"the implicit template failed ({problem}); using a sphere")
     else:

@@ -724,18 +724,23 @@ def grid_interpolation(shape, points, *, spacing=1.0, origin=0.0, periodic=False
         cell[:, k] = ik
         frac[:, k] = tk - ik
     strides = [prod(shape[k + 1 :]) for k in range(p)]
-    corners = np.array(list(itertools.product((0, 1), repeat=p)), dtype=np.int64)  # (2^p, p)
-    cols = np.zeros((m, corners.shape[0]), dtype=np.int64)
-    vals = np.ones((m, corners.shape[0]))
+    # The 2^p corners in itertools.product order (first axis slowest), built as outer sums of
+    # the per-axis column pairs and outer products of the per-axis weight pairs; corner-major
+    # (2^p, m) so every operation runs along the points (point-major was 3x slower).
+    cols = np.zeros((1, m), dtype=np.int64)
+    vals = np.ones((1, m))
     for k in range(p):
-        idx = cell[:, k : k + 1] + corners[None, :, k]
+        idx = np.stack([cell[:, k], cell[:, k] + 1])
         if per[k]:
             idx %= shape[k]
-        cols += idx * strides[k]
-        vals *= np.where(corners[None, :, k] == 1, frac[:, k : k + 1], 1.0 - frac[:, k : k + 1])
-    indptr = np.arange(0, (m + 1) * corners.shape[0], corners.shape[0], dtype=np.int64)
-    H = sp.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(m, prod(shape)))
-    # Corners are generated in increasing column order except where a periodic axis wraps.
-    H.has_canonical_format = False
-    H.sum_duplicates()
+        fk = frac[:, k]
+        cols = (cols[:, None, :] + (idx * strides[k])[None, :, :]).reshape(2 ** (k + 1), m)
+        vals = (vals[:, None, :] * np.stack([1.0 - fk, fk])[None, :, :]).reshape(2 ** (k + 1), m)
+    indptr = np.arange(0, (m + 1) * cols.shape[0], cols.shape[0], dtype=np.int64)
+    H = sp.csr_matrix((vals.T.ravel(), cols.T.ravel(), indptr), shape=(m, prod(shape)))
+    if any(per):  # a wrapped axis puts node 0 after node n - 1
+        H.has_canonical_format = False
+        H.sum_duplicates()
+    else:  # increasing, distinct columns in every row (n >= 2 on every open axis)
+        H.has_canonical_format = True
     return H

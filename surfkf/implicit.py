@@ -61,7 +61,7 @@ AREA_SAMPLES, AREA_CELLS = 20000, 24
 SCREENING_NOISE = 1.0
 
 __all__ = ["IndicatorField", "taubin_smooth", "edge_differences", "edge_laplacian", "edge_divergence", "splat_normals",
-           "indicator_field", "level_set_mesh", "implicit_template", "point_areas"]
+           "indicator_field", "level_set_mesh", "implicit_template", "point_areas", "dense_samples"]
 
 
 @dataclass(frozen=True)
@@ -273,20 +273,52 @@ def splat_normals(points, normals, areas, shape, origin, spacing) -> np.ndarray:
     return np.concatenate(out)
 
 
-def point_areas(points, k: int = 10) -> np.ndarray:
+def point_areas(points, k: int = 10, *, distances=None) -> np.ndarray:
     """Surface area per sample ``pi r_k^2 / k`` from the distance ``r_k`` to its k-th neighbour.
 
     Clipped to [1/4, 4] x the median so a sparse outlier does not weigh like a patch.
+    ``distances : (n,)``, if already known, are the ``r_k`` (no kd-tree query).
     """
     from scipy.spatial import cKDTree
 
     P = as_points(points)
     if P.shape[0] <= k:
         raise InputError(f"points: need more than {k} points to estimate their spacing, got {P.shape[0]}")
-    r = cKDTree(P).query(P, k=k + 1, workers=-1)[0][:, -1]
+    if distances is None:
+        r = cKDTree(P).query(P, k=k + 1, workers=-1)[0][:, -1]
+    else:
+        r = np.asarray(distances, dtype=np.float64)
+        if r.shape != (P.shape[0],):
+            raise InputError(f"distances: expected shape ({P.shape[0]},), got {r.shape}")
     a = np.pi * r**2 / k
     med = np.median(a)
     return np.clip(a, 0.25 * med, 4.0 * med)
+
+
+def dense_samples(points, k_isolated: int = 8, k_area: int = 10):
+    """The points that are not isolated (:func:`surfkf.fit.isolated_points`) and their
+    :func:`point_areas`, from one kd-tree query.
+
+    The areas are measured among all the points (an isolated point is rarely among a dense
+    point's nearest neighbours).
+
+    Returns
+    -------
+    keep : (n,) bool
+    areas : (keep.sum(),) float64 or None
+        None when there are too few points to measure them (the template then says why).
+    """
+    from scipy.spatial import cKDTree
+
+    from .fit import isolated_points
+
+    P = as_points(points)
+    k = max(int(k_isolated), int(k_area))
+    if P.shape[0] <= k:
+        return ~isolated_points(P, int(k_isolated)), None
+    d = cKDTree(P).query(P, k=k + 1, workers=-1)[0]
+    keep = ~isolated_points(P, int(k_isolated), distances=d[:, int(k_isolated)])
+    return keep, point_areas(P[keep], int(k_area), distances=d[keep, int(k_area)])
 
 
 def _oriented_samples(points, normals, areas=None):

@@ -134,7 +134,7 @@ def plane_template(points, resolution=None, margin: float = 0.05) -> TriMesh:
     return TriMesh(V, F)
 
 
-def implicit_surface_template(points, normals, resolution=None, *, sigma=None) -> TriMesh:
+def implicit_surface_template(points, normals, resolution=None, *, sigma=None, areas=None) -> TriMesh:
     """The closed level-set template of :mod:`surfkf.implicit` through oriented points.
 
     Parameters
@@ -148,6 +148,9 @@ def implicit_surface_template(points, normals, resolution=None, *, sigma=None) -
     sigma : float or (n,) float64, optional
         The points' noise (metres; its median is used): bounds the weight of the springs that
         hold the level set to the points (:func:`surfkf.implicit.indicator_field`).
+    areas : (n,) float64, optional
+        Surface area per point (:func:`surfkf.implicit.point_areas`, e.g. from
+        :func:`surfkf.implicit.dense_samples`); default: measured here.
     """
     from .implicit import implicit_template
 
@@ -155,8 +158,8 @@ def implicit_surface_template(points, normals, resolution=None, *, sigma=None) -
     target = _target_vertices(P.shape[0], resolution)
     s = _noise_level(sigma, P.shape[0])
     if target < 0:
-        return implicit_template(P, normals, edge_length=float(resolution), sigma=s)
-    return implicit_template(P, normals, target, sigma=s)
+        return implicit_template(P, normals, edge_length=float(resolution), sigma=s, areas=areas)
+    return implicit_template(P, normals, target, sigma=s, areas=areas)
 
 
 def _noise_level(sigma, n: int):
@@ -166,7 +169,7 @@ def _noise_level(sigma, n: int):
     return float(np.median(as_sigma(sigma, n)))
 
 
-def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=None, sigma=None):
+def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=None, sigma=None, areas=None):
     """The implicit template, or -- when ``requested`` is ``'auto'`` -- a sphere if it fails.
 
     The implicit template fails when its level set is not closed (it ran into the grid's border:
@@ -182,6 +185,8 @@ def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=N
         Oriented outward (toward the sensors).
     resolution, origins, sigma
         As in :func:`make_template`.
+    areas : (n,) float64, optional
+        As in :func:`implicit_surface_template`.
 
     Returns
     -------
@@ -198,7 +203,7 @@ def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=N
     from .metrics import is_closed
 
     try:
-        T = implicit_surface_template(points, normals, resolution, sigma=sigma)
+        T = implicit_surface_template(points, normals, resolution, sigma=sigma, areas=areas)
         problem = None if is_closed(T.F) else "it is not closed"
     except InputError as e:
         if requested != "auto":

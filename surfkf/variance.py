@@ -119,6 +119,12 @@ def selinv_available() -> bool:
     return True
 
 
+def exact_is_auto(n: int) -> bool:
+    """Whether :func:`posterior_variance` with ``method='auto'`` computes ``n`` variances exactly
+    (deterministically: no random numbers drawn)."""
+    return n <= DENSE_MAX or (selinv_available() and n <= AUTO_EXACT_MAX)
+
+
 # ----------------------------------------------------------------------------- exact
 
 
@@ -432,7 +438,7 @@ def posterior_variance(
     have_selinv = selinv_available()
     W = None
     if method == "auto":
-        if n <= DENSE_MAX or (have_selinv and n <= AUTO_EXACT_MAX):
+        if exact_is_auto(n):
             method = "exact"
         else:
             try:

@@ -572,6 +572,21 @@ def test_interpolation_is_multilinear_not_just_linear():
     assert abs((H @ X[:, 0] ** 2)[0] - 0.25**2) > 0.1
 
 
+def test_interpolation_matrix_is_canonical_and_takes_no_points():
+    rng = np.random.default_rng(3)
+    shape = (4, 5, 3)
+    P = rng.uniform(0.0, 1.0, (50, 3)) * (np.array(shape) - 1)
+    H = grid_interpolation(shape, P)
+    # eight distinct, increasing columns per row, flagged canonical without a sort
+    assert H.has_canonical_format and np.all(np.diff(H.indices.reshape(50, 8), axis=1) > 0)
+    ref = H.copy()
+    ref.has_canonical_format = False
+    ref.sum_duplicates()
+    assert np.array_equal(ref.indices, H.indices) and np.array_equal(ref.data, H.data)
+    E = grid_interpolation(shape, np.zeros((0, 3)))
+    assert E.shape == (0, 60) and E.nnz == 0
+
+
 def test_periodic_interpolation_wraps():
     n, h = 6, 0.5
     H = grid_interpolation(n, np.array([2.75, 2.75 + 3.0, 2.75 - 6.0, 0.5]), spacing=h, periodic=True)

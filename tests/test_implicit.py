@@ -6,7 +6,7 @@ import scipy.sparse as sp
 
 from surfkf.errors import InputError
 from surfkf.grid_energy import membrane_energy_grid
-from surfkf.implicit import (_surface_area, edge_differences, implicit_template, indicator_field, level_set_mesh, point_areas,
+from surfkf.implicit import (_surface_area, dense_samples, edge_differences, implicit_template, indicator_field, level_set_mesh, point_areas,
                              splat_normals, taubin_smooth)
 from surfkf.metrics import is_closed
 from surfkf.shapes import icosphere
@@ -144,6 +144,23 @@ def test_surface_area_of_a_coarse_field_and_the_grid_it_sets():
     n1 = implicit_template(P, N, 1500, cells=8).n_vertices
     n4 = implicit_template(P, N, 6000, cells=8).n_vertices
     assert 0.8 * 1500 < n1 < 1.2 * 1500 and 0.8 * 6000 < n4 < 1.2 * 6000
+
+
+def test_dense_samples_is_one_query_for_strays_and_areas():
+    from surfkf.fit import isolated_points
+
+    rng = np.random.default_rng(9)
+    P, _ = _sphere_samples(5000, 0.1, np.zeros(3), rng)
+    far = rng.uniform(-1.0, 1.0, (20, 3)) * 3.0  # sparse, far outside
+    Q = np.vstack([P, far])
+    keep, a = dense_samples(Q)
+    assert np.array_equal(keep, ~isolated_points(Q)) and not keep[-20:].any() and keep[:-20].mean() > 0.99
+    # the strays are never among a dense point's 10 neighbours here: the same areas as measured alone
+    assert np.allclose(a, point_areas(Q[keep]))
+    keep_few, a_few = dense_samples(Q[:8])  # too few to measure areas: the template says why
+    assert keep_few.shape == (8,) and a_few is None
+    with pytest.raises(InputError, match="distances"):
+        point_areas(P, distances=np.ones(3))
 
 
 def test_indicator_field_takes_precomputed_areas():
