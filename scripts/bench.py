@@ -13,7 +13,8 @@ Datasets
 Methods
 -------
 * ``surfkf fit`` / ``surfkf fuse``: the command line (``surfkf.cli.main``, in process) with default
-  settings on the written manifest (or ``bun.conf``); seconds exclude interpreter start-up.
+  settings on the written manifest (or ``bun.conf``); seconds exclude interpreter start-up and
+  are the fastest of ``--repeat`` runs (as are Poisson's, for its chosen setting).
 * ``poisson``: statistical outlier removal, PCA normals oriented toward the sensor origins
   (bunny: propagated consistently over a tangent-plane graph, no origins there), depths x
   density-trim quantiles; the setting with the best chamfer is reported (an oracle choice: it
@@ -81,17 +82,26 @@ def _score(V, F, Vg, Fg, n_samples):
                 closed=bool(is_closed(F)), n_vertices=int(np.asarray(V).shape[0]))
 
 
+#: Timed runs per reported seconds of surfkf and of Poisson's chosen setting (``--repeat``): the
+#: fastest is reported.  On this 2-core machine one run of the same work varies by 15-30 %, and a
+#: process's first run also pays one-time imports.
+REPEAT = 2
+
+
 def _cli(*args):
     """Run ``surfkf ARGS`` in this process (same code path as the shell command, without the
-    interpreter/open3d start-up of a few seconds); returns wall-clock seconds."""
+    interpreter/open3d start-up of a few seconds) ``REPEAT`` times (same outputs: the command is
+    deterministic); returns the fastest wall-clock seconds."""
     from surfkf.cli import main as surfkf_main
 
-    t0 = time.perf_counter()
-    code = surfkf_main([str(a) for a in args])
-    dt = time.perf_counter() - t0
-    if code != 0:
-        raise RuntimeError(f"surfkf {' '.join(map(str, args))} failed with exit code {code}")
-    return dt, ""
+    best = np.inf
+    for _ in range(max(int(REPEAT), 1)):
+        t0 = time.perf_counter()
+        code = surfkf_main([str(a) for a in args])
+        best = min(best, time.perf_counter() - t0)
+        if code != 0:
+            raise RuntimeError(f"surfkf {' '.join(map(str, args))} failed with exit code {code}")
+    return best, ""
 
 
 def _log(msg):
@@ -146,6 +156,10 @@ def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origin
                           fscore=m["fscore"], closed=m["closed"]))
     i = int(np.nanargmin([s["chamfer"] for s in sweep]))
     best = cands[i]
+    for _ in range(max(int(REPEAT), 1) - 1):  # the chosen setting timed again, cleaning included
+        pcd_r, t_r = bench_peers.prepare_oriented_cloud(P, O, orient=orient)
+        again = bench_peers.poisson_sweep(pcd_r, (best["depth"],), (best["trim"],))[0]
+        sweep[i]["seconds"] = min(sweep[i]["seconds"], t_r + again["seconds"])
     m = _score(best["V"], best["F"], Vg, Fg, n_samples)
     rows.append(_row("poisson (best of sweep)", f"depth {best['depth']}, trim {best['trim']:g}, normals {orient}",
                      sweep[i]["seconds"], m, sweep=sweep, n_points_after_sor=len(pcd.points)))
@@ -318,6 +332,7 @@ def figures(results: dict, out: Path) -> list:
 
 
 def main(argv=None) -> int:
+    global REPEAT
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="bench-out", help="output folder [default: bench-out]")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
@@ -329,9 +344,13 @@ def main(argv=None) -> int:
                     help="also run 'surfkf fit' on the bunny (slow: > 5 min on 2 cores)")
     ap.add_argument("--merge", default=None, metavar="RESULTS.json",
                     help="add the datasets of an earlier results.json to this run's tables")
+    ap.add_argument("--repeat", type=int, default=REPEAT,
+                    help=f"timed runs of each surfkf command and of Poisson's chosen setting; the fastest is "
+                         f"reported [default: {REPEAT}; --quick: 1]")
     ap.add_argument("--samples", type=int, default=None,
                     help="surface samples per mesh for the metrics [default: 200000, --quick 5000]")
     args = ap.parse_args(argv)
+    REPEAT = 1 if args.quick else max(int(args.repeat), 1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_samples = args.samples or (5000 if args.quick else 200_000)

@@ -85,12 +85,13 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
                         "kept) [default: auto]")
     p.add_argument("--resolution", type=_resolution, default=None,
                    help="template vertex count (>= 1) or vertex spacing in metres (< 1) "
-                        "[default: follows the data density, ~8 points per vertex]")
+                        "[default: follows the data density, ~16 points per vertex]")
     p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate",
                    help="smoothness energy (Appendix A) [default: thin-plate]")
     p.add_argument("--smoothing", type=_positive_float, default=None,
                    help="smoothing length in metres: the prior weight is set so that it balances the data at "
-                        "this wavelength [default: the template's mean edge length]")
+                        "this wavelength [default: the template's mean edge length; at the default resolution, "
+                        "that of a mesh with ~8 points per vertex]")
     p.add_argument("--sigma", type=_positive_float, default=None,
                    help="range noise standard deviation in metres [default: the manifest's, else 0.001]")
     p.add_argument("--measurement", choices=("spring", "slippery", "point-to-plane"), default=None,
@@ -188,17 +189,22 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution, sigma=
     from .fuse_cli import PREVIEW_POINTS
     from .implicit import dense_samples
     from .normals import scan_normals, subsample_scans
-    from .templates import _target_vertices, implicit_or_sphere, template_kind
+    from .templates import (FIT_POINTS_PER_VERTEX, TEMPLATE_POINTS_PER_VERTEX, _target_vertices, implicit_or_sphere,
+                            template_kind)
 
     P = np.vstack(clouds)
     kind_in = kind
     kind = template_kind(kind, P, origins, True)
     if kind != "implicit":
         return kind
-    # The template needs no more points than fuse's preview; normals are per scan, so subsample per scan.
+    # The template needs no more points than fuse's preview, nor than TEMPLATE_POINTS_PER_VERTEX per
+    # vertex; normals are per scan, so subsample per scan.
     if resolution is None:  # the resolution follows all the data, not the subsample
-        resolution = _target_vertices(P.shape[0], None)
-    scans = subsample_scans(list(zip(clouds, frames)), PREVIEW_POINTS)
+        resolution = _target_vertices(P.shape[0], None, FIT_POINTS_PER_VERTEX)
+    cap = PREVIEW_POINTS
+    if isinstance(resolution, (int, np.integer)) or float(resolution) >= 1.0:  # a vertex count
+        cap = min(cap, int(TEMPLATE_POINTS_PER_VERTEX * float(resolution)))
+    scans = subsample_scans(list(zip(clouds, frames)), cap)
     P = np.vstack([p for p, _ in scans])
     N = np.vstack(scan_normals(scans))
     keep, areas = dense_samples(P)  # stray returns would add blobs to the implicit field
@@ -246,8 +252,13 @@ def _cmd_fit(args) -> int:
                                               args.resolution, float(np.median(s)))
     from .normals import sensor_directions
 
+    smoothing = args.smoothing
+    if smoothing is None and args.resolution is None and not isinstance(template, str):
+        from .prior import default_smoothing
+
+        smoothing = default_smoothing(template, P.shape[0])  # as fit_surface's own default template
     res = fit_surface(
-        P, s, template, resolution=args.resolution, prior=args.prior, smoothing=args.smoothing,
+        P, s, template, resolution=args.resolution, prior=args.prior, smoothing=smoothing,
         measurement=args.measurement or "spring", outliers=args.outliers,
         origins=np.array(origins) if origins else None,
         toward=sensor_directions(zip(clouds, frames)) if args.association == "projective" else None,

@@ -31,10 +31,10 @@ import scipy.sparse as sp
 
 from .errors import InputError
 from .measurements import point_to_plane_terms, spring_terms
-from .prior import offset_prior, prior_order, prior_stiffness, smoothness_weight
+from .prior import default_smoothing, offset_prior, prior_order, prior_stiffness, smoothness_weight
 from .solve import MapSolver
 from .surface import Attachment, TriMesh
-from .templates import make_template
+from .templates import FIT_POINTS_PER_VERTEX, _target_vertices, make_template
 from .threads import blas_single_threaded
 from .validate import as_directions, as_points, as_positive, as_sigma
 
@@ -390,12 +390,14 @@ def fit_surface(
         Initial surface (see :mod:`surfkf.templates`).
     resolution : int or float, optional
         Template vertex count (>= 1) or edge length in metres (< 1); default follows the data
-        density (about 8 points per vertex).
+        density (about ``FIT_POINTS_PER_VERTEX`` = 16 points per vertex).
     prior : {'thin-plate', 'membrane'}
         Smoothness energy on the positions (Appendix A).
     smoothing : float, optional
         Smoothing length ``ell`` in metres (see :func:`surfkf.prior.smoothness_weight`);
-        default: the template's mean edge length.
+        default: the template's mean edge length, or for a template built here at the default
+        resolution the mean edge of a mesh with 8 points per vertex
+        (:func:`surfkf.prior.default_smoothing`).
     measurement : {'spring', 'point-to-plane', 'slippery'}
         Fixed-attachment springs at the closest point (monotone MM iteration), point-to-plane
         springs, or slippery springs (eqs. 36-37: the attachment marginalized over nearby
@@ -482,10 +484,17 @@ def fit_surface(
         raise InputError(f"outliers: expected 'auto', 'off' or a fraction in (0, 1), got {outliers!r}")
     prior_order(prior)
 
+    # a template built here at the default resolution (not a mesh given or read from a file)
+    built = resolution is None and isinstance(template, str) and template in ("auto", "implicit", "sphere", "plane")
+    if built:
+        resolution = _target_vertices(P.shape[0], None, FIT_POINTS_PER_VERTEX)
     tmpl = make_template(template, P, resolution=resolution, origins=origins)
     mesh = tmpl
     K = prior_stiffness(tmpl, prior)
-    ell = tmpl.mean_edge_length if smoothing is None else as_positive(smoothing, "smoothing")
+    if smoothing is not None:
+        ell = as_positive(smoothing, "smoothing")
+    else:
+        ell = default_smoothing(tmpl, P.shape[0]) if built else tmpl.mean_edge_length
     data = _DataModel(P, s, measurement, outliers, tmpl.n_vertices)
     result = FitResult(mesh, tmpl, settings=dict(
         template=template if isinstance(template, str) else "mesh", n_vertices=tmpl.n_vertices,

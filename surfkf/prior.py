@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from .errors import InputError
 from .surface import TriMesh
 
-__all__ = ["prior_stiffness", "offset_prior", "smoothness_weight", "prior_smoothed", "PRIORS"]
+__all__ = ["prior_stiffness", "offset_prior", "smoothness_weight", "default_smoothing", "prior_smoothed", "PRIORS"]
 
 PRIORS = ("membrane", "thin-plate")
 
@@ -50,6 +50,35 @@ def smoothness_weight(info_density: float, length: float, prior: str) -> float:
     if not (info_density > 0 and length > 0):
         raise InputError(f"smoothness_weight: expected positive density and length, got {info_density}, {length}")
     return float(info_density) * float(length) ** (2 * prior_order(prior))
+
+
+#: Data points per vertex of the mesh whose mean edge is the default smoothing length.
+SMOOTHING_POINTS_PER_VERTEX = 8.0
+
+
+def default_smoothing(mesh: TriMesh, n_points: int) -> float:
+    """Smoothing length of a default-resolution template: the mean edge a mesh of the same
+    surface would have with :data:`SMOOTHING_POINTS_PER_VERTEX` data points per vertex, at most
+    ``mesh``'s own.
+
+    Edges scale as ``1 / sqrt(vertices)`` over a fixed area, so this is
+    ``e sqrt(SMOOTHING_POINTS_PER_VERTEX n / n_points)`` for a mesh of ``n`` vertices and mean
+    edge ``e``.  The fit's default template has about twice the points per vertex
+    (:data:`surfkf.templates.FIT_POINTS_PER_VERTEX`) and keeps the smoothing of the denser mesh:
+    the smoothing length, not the vertex spacing, sets the accuracy there.  (A user's coarse
+    template with dense data keeps its own edge: with the prior weakened below the mesh scale the
+    ray steps of the fit stop contracting, tests/test_fit.py.)
+
+    Parameters
+    ----------
+    mesh : TriMesh
+    n_points : int
+        Number of data points (> 0).
+    """
+    if int(n_points) <= 0:
+        raise InputError(f"n_points: expected a positive count, got {n_points}")
+    e = mesh.mean_edge_length
+    return float(e * min(1.0, np.sqrt(SMOOTHING_POINTS_PER_VERTEX * mesh.n_vertices / int(n_points))))
 
 
 def offset_prior(K: sp.csr_matrix, X0: np.ndarray, N: np.ndarray, lam: float, rest=None):

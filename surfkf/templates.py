@@ -27,6 +27,16 @@ __all__ = ["make_template", "sphere_template", "plane_template", "implicit_surfa
 
 #: Default data points per template vertex when the resolution follows the data.
 POINTS_PER_VERTEX = 8.0
+#: ... for :func:`surfkf.fit.fit_surface`, whose default smoothing length stays that of the
+#: POINTS_PER_VERTEX mesh (:func:`surfkf.prior.default_smoothing`): the smoothing length, not the
+#: vertex spacing, sets its accuracy (measured: half the vertices, the same surfaces to within
+#: 3 %, docs/benchmarks.md).
+FIT_POINTS_PER_VERTEX = 16.0
+#: Points the command line's fit template is built from, per template vertex (at most): 12 per
+#: cell of its grid, three times the fewest the grid allows (:func:`surfkf.implicit.implicit_template`).
+#: Measured against all the points (16 per vertex): the same fitted surfaces within 0.003 mm on
+#: the benchmark objects, 0.15-0.2 s less on the synthetic scans (docs/benchmarks.md).
+TEMPLATE_POINTS_PER_VERTEX = 8.0
 
 
 def surrounds(points, origins=None, *, bins: int = 12, coverage: float = 0.6) -> bool:
@@ -61,9 +71,9 @@ def surrounds(points, origins=None, *, bins: int = 12, coverage: float = 0.6) ->
     return occupied >= coverage * 2 * bins * bins
 
 
-def _target_vertices(n_points: int, resolution) -> int:
+def _target_vertices(n_points: int, resolution, points_per_vertex: float = POINTS_PER_VERTEX) -> int:
     if resolution is None:
-        return int(np.clip(n_points / POINTS_PER_VERTEX, 642, 163842))
+        return int(np.clip(n_points / float(points_per_vertex), 642, 163842))
     r = float(resolution)
     if r <= 0:
         raise InputError(f"resolution: expected a positive vertex count or spacing, got {resolution}")

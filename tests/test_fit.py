@@ -250,3 +250,27 @@ def test_converged_fit_returns_the_posterior_system_at_its_own_surface():
     np.testing.assert_array_equal(res.attachment.face, ref.face)
     assert np.abs(res.attachment.points - ref.points).max() < 1e-12
     np.testing.assert_array_equal(res.data_sigma, np.full(P.shape[0], 5e-4))  # Gaussian springs
+
+
+def test_default_resolution_and_smoothing_of_the_fit():
+    from surfkf.prior import SMOOTHING_POINTS_PER_VERTEX, default_smoothing
+    from surfkf.templates import FIT_POINTS_PER_VERTEX, POINTS_PER_VERTEX
+
+    T = TriMesh(*icosphere(3, 0.1))  # 642 vertices
+    n, e = T.n_vertices, T.mean_edge_length
+    # the mean edge a mesh with 8 points per vertex would have: edges scale as 1/sqrt(vertices)
+    assert default_smoothing(T, int(SMOOTHING_POINTS_PER_VERTEX * n)) == pytest.approx(e)
+    assert default_smoothing(T, int(2 * SMOOTHING_POINTS_PER_VERTEX * n)) == pytest.approx(e / np.sqrt(2), rel=1e-3)
+    assert default_smoothing(T, n) == pytest.approx(e)  # never above the mesh's own edge
+    with pytest.raises(InputError, match="n_points"):
+        default_smoothing(T, 0)
+    assert FIT_POINTS_PER_VERTEX == 2 * POINTS_PER_VERTEX
+    P = _sphere_points(2 * int(FIT_POINTS_PER_VERTEX) * 642)  # a 16-ppv target between levels 3 and 4
+    built = fit_surface(P, 5e-4, "sphere", max_iterations=2)
+    Tb = built.template
+    assert built.settings["smoothing"] == pytest.approx(default_smoothing(Tb, P.shape[0]))
+    assert built.settings["smoothing"] < Tb.mean_edge_length  # the denser mesh's smoothing
+    given = fit_surface(P, 5e-4, Tb, max_iterations=2)  # a mesh given keeps its own edge
+    assert given.settings["smoothing"] == pytest.approx(Tb.mean_edge_length)
+    chosen = fit_surface(P, 5e-4, "sphere", resolution=642, max_iterations=2)  # a resolution given: its edge
+    assert chosen.settings["smoothing"] == pytest.approx(chosen.template.mean_edge_length)
