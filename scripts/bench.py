@@ -344,13 +344,15 @@ def main(argv=None) -> int:
                     help="also run 'surfkf fit' on the bunny (slow: > 5 min on 2 cores)")
     ap.add_argument("--merge", default=None, metavar="RESULTS.json",
                     help="add the datasets of an earlier results.json to this run's tables")
-    ap.add_argument("--repeat", type=int, default=REPEAT,
+    ap.add_argument("--repeat", type=int, default=None,
                     help=f"timed runs of each surfkf command and of Poisson's chosen setting; the fastest is "
                          f"reported [default: {REPEAT}; --quick: 1]")
     ap.add_argument("--samples", type=int, default=None,
                     help="surface samples per mesh for the metrics [default: 200000, --quick 5000]")
     args = ap.parse_args(argv)
-    REPEAT = 1 if args.quick else max(int(args.repeat), 1)
+    if args.repeat is not None and args.repeat < 1:
+        ap.error(f"--repeat: expected a count >= 1, got {args.repeat}")
+    REPEAT = args.repeat or (1 if args.quick else REPEAT)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_samples = args.samples or (5000 if args.quick else 200_000)

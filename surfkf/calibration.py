@@ -360,6 +360,10 @@ def _ridged_factor(M, floor: float = 0.0):
                 raise
 
 
+#: Largest system whose exact posterior variance and factorization run side by side.
+PARALLEL_EXACT_MAX = 100_000
+
+
 def _posterior_and_factor(A):
     """``L D L^T`` of ``A`` and, when it is exact (needs no random numbers), ``diag(A^-1)``.
 
@@ -372,11 +376,14 @@ def _posterior_and_factor(A):
     from concurrent.futures import ThreadPoolExecutor
 
     from .sampling import LDLFactor
+    from .threads import single_blas_thread
     from .variance import exact_is_auto, posterior_variance
 
     if not exact_is_auto(A.shape[0]):
         return None, LDLFactor(A)
-    with ThreadPoolExecutor(max_workers=1) as pool:
+    if A.shape[0] > PARALLEL_EXACT_MAX:  # both factors in memory at once: not where memory is short
+        return posterior_variance(A, method="exact").variance, LDLFactor(A)
+    with single_blas_thread(), ThreadPoolExecutor(max_workers=1) as pool:  # two threads, not 2 x BLAS's
         job = pool.submit(posterior_variance, A, method="exact")
         fac = LDLFactor(A)
         return job.result().variance, fac

@@ -78,20 +78,21 @@ def _resolution(text: str) -> float:
     return int(v) if v >= 1 else v
 
 
-def _add_model_options(p: argparse.ArgumentParser) -> None:
+def _add_model_options(p: argparse.ArgumentParser, command: str = "fuse") -> None:
     p.add_argument("--template", default="auto",
                    help="auto (all-round data: the closed level set of an implicit fit to the oriented points; "
                         "one-sided data: a plane patch), implicit, sphere, plane, or a mesh file (vertex order "
                         "kept) [default: auto]")
     p.add_argument("--resolution", type=_resolution, default=None,
                    help="template vertex count (>= 1) or vertex spacing in metres (< 1) "
-                        "[default: follows the data density, ~16 points per vertex]")
+                        f"[default: follows the data density, ~{16 if command == 'fit' else 8} points per vertex]")
     p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate",
                    help="smoothness energy (Appendix A) [default: thin-plate]")
     p.add_argument("--smoothing", type=_positive_float, default=None,
                    help="smoothing length in metres: the prior weight is set so that it balances the data at "
-                        "this wavelength [default: the template's mean edge length; at the default resolution, "
-                        "that of a mesh with ~8 points per vertex]")
+                        "this wavelength [default: the template's mean edge length"
+                        + ("; for a template the command builds at the default resolution, that of a mesh with ~8 "
+                           "points per vertex]" if command == "fit" else "]"))
     p.add_argument("--sigma", type=_positive_float, default=None,
                    help="range noise standard deviation in metres [default: the manifest's, else 0.001]")
     p.add_argument("--measurement", choices=("spring", "slippery", "point-to-plane"), default=None,
@@ -134,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "surfkf.calibration, docs/uncertainty.md)")
     # The calibrated variance became the default; the old opt-in flag is still accepted.
     kind.add_argument("--calibrated-variance", action="store_true", help=argparse.SUPPRESS)
-    _add_model_options(pf)
+    _add_model_options(pf, "fit")
     pf.set_defaults(func=_cmd_fit)
 
     try:
@@ -189,8 +190,8 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution, sigma=
     from .fuse_cli import PREVIEW_POINTS
     from .implicit import dense_samples
     from .normals import scan_normals, subsample_scans
-    from .templates import (FIT_POINTS_PER_VERTEX, TEMPLATE_POINTS_PER_VERTEX, _target_vertices, implicit_or_sphere,
-                            template_kind)
+    from .templates import (FIT_POINTS_PER_VERTEX, TEMPLATE_MIN_POINTS, TEMPLATE_POINTS_PER_VERTEX, _target_vertices,
+                            implicit_or_sphere, template_kind)
 
     P = np.vstack(clouds)
     kind_in = kind
@@ -198,12 +199,12 @@ def _implicit_or_auto_template(kind, clouds, frames, origins, resolution, sigma=
     if kind != "implicit":
         return kind
     # The template needs no more points than fuse's preview, nor than TEMPLATE_POINTS_PER_VERTEX per
-    # vertex; normals are per scan, so subsample per scan.
+    # vertex (but TEMPLATE_MIN_POINTS for coarse ones); normals are per scan, so subsample per scan.
     if resolution is None:  # the resolution follows all the data, not the subsample
         resolution = _target_vertices(P.shape[0], None, FIT_POINTS_PER_VERTEX)
     cap = PREVIEW_POINTS
-    if isinstance(resolution, (int, np.integer)) or float(resolution) >= 1.0:  # a vertex count
-        cap = min(cap, int(TEMPLATE_POINTS_PER_VERTEX * float(resolution)))
+    if float(resolution) >= 1.0:  # a vertex count
+        cap = min(cap, max(int(TEMPLATE_POINTS_PER_VERTEX * float(resolution)), TEMPLATE_MIN_POINTS))
     scans = subsample_scans(list(zip(clouds, frames)), cap)
     P = np.vstack([p for p, _ in scans])
     N = np.vstack(scan_normals(scans))

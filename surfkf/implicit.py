@@ -45,11 +45,17 @@ TEMPLATE_SMOOTHING = 10
 
 #: Marching-cubes vertices per h^2 of surface (measured on spheres: 1.49).
 MC_VERTICES_PER_CELL_AREA = 1.5
-#: Grid cells across the data: at least (shape fidelity of coarse templates), and at most (for
-#: fine meshes).  Between them the wanted vertex count sets the grid (:func:`implicit_template`).
-#: Measured: 40 instead of a fixed 80-cell field resampled to the wanted count left every
-#: fitted and fused surface of ``scripts/bench_objects.py`` within 0.001 mm (docs/benchmarks.md).
-DEFAULT_CELLS, MAX_CELLS = 40, 128
+#: Grid cells across the data: of a field without a wanted vertex count (shape fidelity), and
+#: at most (for fine meshes).
+DEFAULT_CELLS, MAX_CELLS = 80, 128
+#: With a wanted vertex count that count sets the grid (:func:`implicit_template`), at least this
+#: many cells across.  Measured: 40 instead of a fixed 80-cell field resampled to the count left
+#: the fitted and fused surfaces of the four default cases of ``scripts/bench_objects.py`` within
+#: 0.001 mm (docs/benchmarks.md).
+MIN_CELLS = 40
+#: Points per block of :meth:`IndicatorField.value_and_gradient` (its gather of 64 coefficients
+#: and their indices takes about 1 kB a point).
+GATHER_CHUNK = 50_000
 #: The coarse field that measures the surface's area for a template's grid (:func:`_surface_area`).
 AREA_SAMPLES, AREA_CELLS = 20000, 24
 
@@ -104,6 +110,9 @@ class IndicatorField:
         interpolations) and exact.
         """
         X = np.asarray(X, dtype=np.float64).reshape(-1, 3)
+        if X.shape[0] > GATHER_CHUNK:  # the gather holds 64 coefficients per point
+            parts = [self.value_and_gradient(X[i:i + GATHER_CHUNK]) for i in range(0, X.shape[0], GATHER_CHUNK)]
+            return np.concatenate([v for v, _ in parts]), np.vstack([g for _, g in parts])
         C = self._coeffs(3)
         c = (X - self.origin) / self.spacing
         i0 = np.floor(c).astype(np.int64)
@@ -575,15 +584,16 @@ def implicit_template(points, normals, target_vertices: int | None = None, *, ed
     **options
         Passed to :func:`indicator_field` (e.g. ``sigma``, the points' noise).  With a vertex
         count or edge length, ``cells`` is the *fewest* grid cells across the data (default
-        :data:`DEFAULT_CELLS`): the field is solved once, on the grid whose marching cubes give
+        :data:`MIN_CELLS`): the field is solved once, on the grid whose marching cubes give
         the wanted count (finer than ``cells`` when needed, down to twice the point spacing).
     """
     from .surface import TriMesh
 
     # once: the field and the spacing floor below use the valid samples and their areas
     P, N, a = _oriented_samples(points, normals, options.pop("areas", None))
-    cells = options.pop("cells", DEFAULT_CELLS)
-    if (edge_length is None and target_vertices is None) or "spacing" in options:
+    counted = not ((edge_length is None and target_vertices is None) or "spacing" in options)
+    cells = options.pop("cells", MIN_CELLS if counted else DEFAULT_CELLS)
+    if not counted:
         field = indicator_field(P, N, cells=cells, areas=a, **options)
     else:
         # Marching cubes gives about MC_VERTICES_PER_CELL_AREA vertices per h^2 of surface, so

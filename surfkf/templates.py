@@ -33,10 +33,14 @@ POINTS_PER_VERTEX = 8.0
 #: 3 %, docs/benchmarks.md).
 FIT_POINTS_PER_VERTEX = 16.0
 #: Points the command line's fit template is built from, per template vertex (at most): 12 per
-#: cell of its grid, three times the fewest the grid allows (:func:`surfkf.implicit.implicit_template`).
+#: cell of its grid where the count sets the grid, three times the fewest the grid allows
+#: (:func:`surfkf.implicit.implicit_template`).
 #: Measured against all the points (16 per vertex): the same fitted surfaces within 0.003 mm on
 #: the benchmark objects, 0.15-0.2 s less on the synthetic scans (docs/benchmarks.md).
 TEMPLATE_POINTS_PER_VERTEX = 8.0
+#: ... but never fewer than this many: a coarse template's grid is set by its fewest cells
+#: (:data:`surfkf.implicit.MIN_CELLS`), not by the count, and still needs its samples per cell.
+TEMPLATE_MIN_POINTS = 20_000
 
 
 def surrounds(points, origins=None, *, bins: int = 12, coverage: float = 0.6) -> bool:

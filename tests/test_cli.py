@@ -432,3 +432,22 @@ def test_fit_association_rays_or_closest_points(tmp_path):
     assert not any(it["phase"] == "ray" for it in reports["closest"]["iterations"])
     p = run("fit", man, "-o", tmp_path / "x.ply", "--association", "sideways")
     assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def test_fit_default_template_and_smoothing(tmp_path):
+    # the command's own template has ~16 points per vertex and the smoothing of an 8-per-vertex mesh,
+    # as fit_surface's own default templates (surfkf.prior.default_smoothing)
+    from surfkf.shapes import blob
+    from surfkf.simulate import Intrinsics, static_sequence, write_sequence
+
+    V, F = blob(3)
+    seq = static_sequence(V, F, n_views=6, sigma=1e-3, intrinsics=Intrinsics.from_fov(160, 120, 40.0), rng=0)
+    man = write_sequence(tmp_path / "data", seq, kind="points", sigma=1e-3)
+    rep_path = tmp_path / "fit.json"
+    run("fit", man, "-o", tmp_path / "fit.ply", "--no-variance", "--report", rep_path, "--quiet", check=0)
+    st = json.loads(rep_path.read_text())["settings"]
+    n, m = st["n_vertices"], st["n_points"]
+    assert m / n == pytest.approx(16.0, rel=0.1)
+    out = read_mesh_data(tmp_path / "fit.ply")
+    edge = np.linalg.norm(out.V[out.F[:, [1, 2, 0]]] - out.V[out.F], axis=2).mean()
+    assert st["smoothing"] == pytest.approx(edge * np.sqrt(8.0 * n / m), rel=0.1)  # about edge / sqrt(2)

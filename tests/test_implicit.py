@@ -132,7 +132,7 @@ def test_implicit_template_on_a_sphere_scan_and_bad_input():
         indicator_field(P[:5], N[:5])
 
 
-def test_surface_area_of_a_coarse_field_and_the_grid_it_sets():
+def test_surface_area_of_a_coarse_field_and_the_grid_it_sets(monkeypatch):
     rng = np.random.default_rng(8)
     P, N = _sphere_samples(30000, 0.1, np.zeros(3), rng, 0.0005)
     a = point_areas(P)
@@ -140,10 +140,23 @@ def test_surface_area_of_a_coarse_field_and_the_grid_it_sets():
     # all points, and every second one standing for two (more points than the samples)
     for samples in (50000, 15000):
         assert abs(_surface_area(P, N, a, {}, samples=samples) / exact - 1.0) < 0.03
-    # the grid follows the wanted count, not `cells` (a floor): 4x the vertices, half the spacing
+    # the grid follows the wanted count, not `cells` (a floor): one field at the spacing marching
+    # cubes needs, 4x the vertices at half the spacing (level_set_mesh would resample any grid)
+    import surfkf.implicit as implicit
+
+    solved = []
+
+    def recording(*args, **kwargs):
+        field = indicator_field(*args, **kwargs)
+        if kwargs.get("spacing") is not None:
+            solved.append(field.spacing)
+        return field
+
+    monkeypatch.setattr(implicit, "indicator_field", recording)
     n1 = implicit_template(P, N, 1500, cells=8).n_vertices
     n4 = implicit_template(P, N, 6000, cells=8).n_vertices
     assert 0.8 * 1500 < n1 < 1.2 * 1500 and 0.8 * 6000 < n4 < 1.2 * 6000
+    assert len(solved) == 2 and solved[0] / solved[1] == pytest.approx(2.0, rel=0.05)
 
 
 def test_dense_samples_is_one_query_for_strays_and_areas():
