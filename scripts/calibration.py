@@ -79,23 +79,24 @@ def cli_template(kind, P, origins, nominal, resolution):
     from surfkf.fuse import FuseSettings
     from surfkf.fuse_template import fuse_template
     from surfkf.normals import oriented_normals
-    from surfkf.templates import _target_vertices, implicit_or_sphere
+    from surfkf.templates import FIT_POINTS_PER_VERTEX, POINTS_PER_VERTEX, _target_vertices, implicit_or_sphere
 
     N = np.vstack([oriented_normals(p, origins[k] - p) for k, p in enumerate(P)])
     Q = np.vstack(P)
-    if resolution is None:
-        resolution = _target_vertices(Q.shape[0], None)
+    if resolution is None:  # fit: its own default density (its smoothing: see one_case)
+        per_vertex = POINTS_PER_VERTEX if kind.startswith("fuse") else FIT_POINTS_PER_VERTEX
+        resolution = _target_vertices(Q.shape[0], None, per_vertex)
     if kind.startswith("fuse"):
         return fuse_template(Q, N, FuseSettings(), origins=origins, sigma=nominal, resolution=resolution)[1]
     keep = ~isolated_points(Q)
     return implicit_or_sphere("auto", Q[keep], N[keep], resolution=resolution, sigma=nominal)[1]  # as surfkf fit
 
 
-def run_fit(P, template, nominal, method):
+def run_fit(P, template, nominal, method, smoothing=None):
     from surfkf.fit import fit_surface
 
     return fit_surface(np.vstack(P), np.concatenate([np.full(len(p), nominal) for p in P]), template,
-                       measurement=method)
+                       measurement=method, smoothing=smoothing)
 
 
 def run_fuse(P, template, nominal):
@@ -117,11 +118,11 @@ def run_fuse_depth(seq, template, nominal):
     return fuser
 
 
-def estimate(kind, P, template, nominal, seq=None):
+def estimate(kind, P, template, nominal, seq=None, smoothing=None):
     if kind.startswith("fuse"):
         fu = run_fuse_depth(seq, template, nominal) if kind == "fuse-depth" else run_fuse(P, template, nominal)
         return fu, fu.vertices(), fu.template.F
-    res = run_fit(P, template, nominal, kind)
+    res = run_fit(P, template, nominal, kind, smoothing)
     return res, res.V, res.F
 
 
@@ -143,11 +144,16 @@ def one_case(obj, sigma, resolution, kind, seed, with_cal=True):
     P0, _, seq0 = simulate(Vt, Ft, 0.0, seed)
     t0 = time.perf_counter()
     T = cli_template(kind, P, origins, sigma, resolution)
-    est, V, F = estimate(kind, P, T, sigma, seq)
+    smoothing = None
+    if resolution is None and not kind.startswith("fuse"):  # as `surfkf fit` with its own template
+        from surfkf.prior import default_smoothing
+
+        smoothing = default_smoothing(T, sum(map(len, P)))
+    est, V, F = estimate(kind, P, T, sigma, seq, smoothing)
     seconds = time.perf_counter() - t0
     var = est.normal_variance()
     # the noise-free reference starts from the same template: its error is the bias of the pipeline
-    _, V0, _ = estimate(kind, P0, T, sigma, seq0)
+    _, V0, _ = estimate(kind, P0, T, sigma, seq0, smoothing)
     e = signed_distances(V, Vt, Ft)
     e0 = signed_distances(V0, Vt, Ft) if V0.shape == V.shape else np.zeros_like(e)
     std = np.sqrt(np.maximum(var, 1e-30))
