@@ -31,6 +31,11 @@ __all__ = ["TEMPLATE_PRIOR_SMOOTHING", "fuse_template"]
 #: bunny 0.078 -> 0.093 (surfkf fuse; in a script, 1.0: 0.067 / 0.082 / 0.083;
 #: 2.0: 0.058 / 0.070 / 0.098).
 TEMPLATE_PRIOR_SMOOTHING = 1.5
+#: Fewest grid cells across the data of the fusion's implicit template: the filter's prior acts
+#: on the deformation from the template and keeps its error, so its field stays at 80 cells and is
+#: resampled to the vertex count (measured on the bundled example: 0.070 mm fused; the fit's 40,
+#: which lets the count set the grid, gave 0.075 mm).
+TEMPLATE_CELLS = 80
 
 
 def fuse_template(points, normals, settings, *, template="auto", resolution=None, origins=None, sigma=0.001,
@@ -83,7 +88,8 @@ def fuse_template(points, normals, settings, *, template="auto", resolution=None
             sigma = np.asarray(sigma)[keep]
     kind = template_kind(template, P0, origins, N0 is not None)
     if kind == "implicit":
-        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution, sigma=sigma, areas=areas)
+        kind, mesh, problem = implicit_or_sphere(template, P0, N0, resolution=resolution, sigma=sigma, areas=areas,
+                                                 cells=TEMPLATE_CELLS)
         if problem:
             warnings.append(f"the implicit template failed ({problem}); using a sphere")
     else:

@@ -148,7 +148,7 @@ def plane_template(points, resolution=None, margin: float = 0.05) -> TriMesh:
     return TriMesh(V, F)
 
 
-def implicit_surface_template(points, normals, resolution=None, *, sigma=None, areas=None) -> TriMesh:
+def implicit_surface_template(points, normals, resolution=None, *, sigma=None, areas=None, cells=None) -> TriMesh:
     """The closed level-set template of :mod:`surfkf.implicit` through oriented points.
 
     Parameters
@@ -165,15 +165,19 @@ def implicit_surface_template(points, normals, resolution=None, *, sigma=None, a
     areas : (n,) float64, optional
         Surface area per point (:func:`surfkf.implicit.point_areas`, e.g. from
         :func:`surfkf.implicit.dense_samples`); default: measured here.
+    cells : int, optional
+        Fewest grid cells across the data (:func:`surfkf.implicit.implicit_template`; default
+        :data:`surfkf.implicit.MIN_CELLS`).
     """
     from .implicit import implicit_template
 
     P = as_points(points, allow_empty=False)
     target = _target_vertices(P.shape[0], resolution)
     s = _noise_level(sigma, P.shape[0])
+    extra = {} if cells is None else {"cells": int(cells)}
     if target < 0:
-        return implicit_template(P, normals, edge_length=float(resolution), sigma=s, areas=areas)
-    return implicit_template(P, normals, target, sigma=s, areas=areas)
+        return implicit_template(P, normals, edge_length=float(resolution), sigma=s, areas=areas, **extra)
+    return implicit_template(P, normals, target, sigma=s, areas=areas, **extra)
 
 
 def _noise_level(sigma, n: int):
@@ -183,7 +187,8 @@ def _noise_level(sigma, n: int):
     return float(np.median(as_sigma(sigma, n)))
 
 
-def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=None, sigma=None, areas=None):
+def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=None, sigma=None, areas=None,
+                       cells=None):
     """The implicit template, or -- when ``requested`` is ``'auto'`` -- a sphere if it fails.
 
     The implicit template fails when its level set is not closed (it ran into the grid's border:
@@ -199,7 +204,7 @@ def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=N
         Oriented outward (toward the sensors).
     resolution, origins, sigma
         As in :func:`make_template`.
-    areas : (n,) float64, optional
+    areas, cells : optional
         As in :func:`implicit_surface_template`.
 
     Returns
@@ -217,7 +222,7 @@ def implicit_or_sphere(requested, points, normals, *, resolution=None, origins=N
     from .metrics import is_closed
 
     try:
-        T = implicit_surface_template(points, normals, resolution, sigma=sigma, areas=areas)
+        T = implicit_surface_template(points, normals, resolution, sigma=sigma, areas=areas, cells=cells)
         problem = None if is_closed(T.F) else "it is not closed"
     except InputError as e:
         if requested != "auto":
