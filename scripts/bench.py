@@ -88,14 +88,14 @@ def _score(V, F, Vg, Fg, n_samples):
 REPEAT = 2
 
 
-def _cli(*args):
+def _cli(*args, repeat: int = 1):
     """Run ``surfkf ARGS`` in this process (same code path as the shell command, without the
-    interpreter/open3d start-up of a few seconds) ``REPEAT`` times (same outputs: the command is
+    interpreter/open3d start-up of a few seconds) ``repeat`` times (same outputs: the command is
     deterministic); returns the fastest wall-clock seconds."""
     from surfkf.cli import main as surfkf_main
 
     best = np.inf
-    for _ in range(max(int(REPEAT), 1)):
+    for _ in range(max(int(repeat), 1)):
         t0 = time.perf_counter()
         code = surfkf_main([str(a) for a in args])
         best = min(best, time.perf_counter() - t0)
@@ -115,12 +115,13 @@ def _row(method, setting, seconds, metrics, **extra):
     return r
 
 
-def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, fuse=True, extra_fits=(), log=_log):
+def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, fuse=True, extra_fits=(), log=_log,
+                repeat: int = 1):
     from surfkf.io import read_mesh
 
     if fit:
         out = work / "surfkf_fit.ply"
-        dt, _ = _cli("fit", *inputs, "-o", out, "--report", work / "surfkf_fit.json", "--quiet")
+        dt, _ = _cli("fit", *inputs, "-o", out, "--report", work / "surfkf_fit.json", "--quiet", repeat=repeat)
         V, F = read_mesh(out)
         rep = json.loads((work / "surfkf_fit.json").read_text())
         rows.append(_row("surfkf fit", "defaults", dt, _score(V, F, Vg, Fg, n_samples),
@@ -129,7 +130,7 @@ def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, fuse=T
     for label, opts in extra_fits:
         stem = "surfkf_" + "".join(c if c.isalnum() else "_" for c in label)
         out = work / f"{stem}.ply"
-        dt, _ = _cli("fit", *inputs, "-o", out, "--report", work / f"{stem}.json", "--quiet", *opts)
+        dt, _ = _cli("fit", *inputs, "-o", out, "--report", work / f"{stem}.json", "--quiet", *opts, repeat=repeat)
         V, F = read_mesh(out)
         rep = json.loads((work / f"{stem}.json").read_text())
         rows.append(_row(label, " ".join(opts), dt, _score(V, F, Vg, Fg, n_samples),
@@ -138,13 +139,13 @@ def _run_surfkf(rows, inputs, work: Path, Vg, Fg, n_samples, *, fit=True, fuse=T
     if not fuse:
         return
     outdir = work / "surfkf_fuse"
-    dt, _ = _cli("fuse", *inputs, "-o", outdir, "--quiet")
+    dt, _ = _cli("fuse", *inputs, "-o", outdir, "--quiet", repeat=repeat)
     V, F = read_mesh(outdir / "surface.ply")
     rows.append(_row("surfkf fuse", "defaults", dt, _score(V, F, Vg, Fg, n_samples)))
     log(f"  surfkf fuse: {dt:.1f} s, chamfer {rows[-1]['chamfer'] * 1e3:.3f} mm")
 
 
-def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origins", log=_log):
+def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origins", log=_log, repeat: int = 1):
     """Sweep; choose by chamfer on a cheap score, rescore the winner with the full sample count."""
     pcd, t_prep = bench_peers.prepare_oriented_cloud(P, O, orient=orient)
     cands = bench_peers.poisson_sweep(pcd, depths, trims)
@@ -156,7 +157,7 @@ def _run_poisson(rows, P, O, Vg, Fg, n_samples, depths, trims, *, orient="origin
                           fscore=m["fscore"], closed=m["closed"]))
     i = int(np.nanargmin([s["chamfer"] for s in sweep]))
     best = cands[i]
-    for _ in range(max(int(REPEAT), 1) - 1):  # the chosen setting timed again, cleaning included
+    for _ in range(max(int(repeat), 1) - 1):  # the chosen setting timed again, cleaning included
         pcd_r, t_r = bench_peers.prepare_oriented_cloud(P, O, orient=orient)
         again = bench_peers.poisson_sweep(pcd_r, (best["depth"],), (best["trim"],))[0]
         sweep[i]["seconds"] = min(sweep[i]["seconds"], t_r + again["seconds"])
@@ -198,7 +199,7 @@ def _run_nricp(rows, V0, F0, P, Vg, Fg, n_samples, *, quick=False, log=_log):
 # datasets
 
 
-def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log, methods=None) -> list:
+def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log, methods=None, repeat: int = 1) -> list:
     from surfkf.shapes import blob
     from surfkf.simulate import Intrinsics, depth_scan_to_points, static_sequence, write_sequence
 
@@ -224,10 +225,10 @@ def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log, metho
     extra = [(label, opts) for key, label, opts in EXTRA_FITS if key in methods]
     if {"fit", "fuse"} & methods or extra:
         _run_surfkf(rows, [manifest], work, V, F, n_samples, fit="fit" in methods, fuse="fuse" in methods,
-                    extra_fits=extra, log=log)
+                    extra_fits=extra, log=log, repeat=repeat)
     if "poisson" in methods:
         depths, trims = ((6,), (0.0, 0.05)) if quick else ((7, 8, 9), (0.0, 0.01, 0.02, 0.05, 0.1))
-        _run_poisson(rows, P, O, V, F, n_samples, depths, trims, log=log)
+        _run_poisson(rows, P, O, V, F, n_samples, depths, trims, log=log, repeat=repeat)
     if "tsdf" in methods:
         K = seq.frames[0].camera.intrinsics.K
         for vox in ((0.002,) if quick else (0.002, 0.001)):
@@ -243,7 +244,8 @@ def synthetic(mode: str, out: Path, quick: bool, n_samples: int, log=_log, metho
     return rows
 
 
-def bunny(out: Path, quick: bool, n_samples: int, log=_log, *, with_fit: bool = False) -> list | None:
+def bunny(out: Path, quick: bool, n_samples: int, log=_log, *, with_fit: bool = False,
+          repeat: int = 1) -> list | None:
     conf = BUNNY / "data" / "bun.conf"
     gt = BUNNY / "reconstruction" / "bun_zipper.ply"
     if not (conf.exists() and gt.exists()):
@@ -270,9 +272,9 @@ def bunny(out: Path, quick: bool, n_samples: int, log=_log, *, with_fit: bool = 
     P = np.vstack(clouds)
     log(f"bunny: {len(clouds)} scans, {P.shape[0]} points, truth {Vg.shape[0]} vertices")
     rows: list = []
-    _run_surfkf(rows, inputs, work, Vg, Fg, n_samples, fit=with_fit and not quick, log=log)
+    _run_surfkf(rows, inputs, work, Vg, Fg, n_samples, fit=with_fit and not quick, log=log, repeat=repeat)
     depths, trims = ((6,), (0.0,)) if quick else ((7, 8, 9), (0.0, 0.01, 0.02, 0.05, 0.1))
-    _run_poisson(rows, P, None, Vg, Fg, n_samples, depths, trims, orient="tangent", log=log)
+    _run_poisson(rows, P, None, Vg, Fg, n_samples, depths, trims, orient="tangent", log=log, repeat=repeat)
     return rows
 
 
@@ -332,7 +334,6 @@ def figures(results: dict, out: Path) -> list:
 
 
 def main(argv=None) -> int:
-    global REPEAT
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="bench-out", help="output folder [default: bench-out]")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
@@ -352,7 +353,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.repeat is not None and args.repeat < 1:
         ap.error(f"--repeat: expected a count >= 1, got {args.repeat}")
-    REPEAT = args.repeat or (1 if args.quick else REPEAT)
+    repeat = args.repeat or (1 if args.quick else REPEAT)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     n_samples = args.samples or (5000 if args.quick else 200_000)
@@ -361,9 +362,10 @@ def main(argv=None) -> int:
                    n_samples=n_samples, thresholds_m=list(THRESHOLDS), datasets={})
     for mode in [m for m in args.modes.split(",") if m]:
         results["datasets"][f"synthetic-{mode}"] = synthetic(mode, out, args.quick, n_samples,
-                                                             methods=[m for m in args.methods.split(",") if m])
+                                                             methods=[m for m in args.methods.split(",") if m],
+                                                             repeat=repeat)
     if not args.no_bunny:
-        results["datasets"]["bunny"] = bunny(out, args.quick, n_samples, with_fit=args.bunny_fit)
+        results["datasets"]["bunny"] = bunny(out, args.quick, n_samples, with_fit=args.bunny_fit, repeat=repeat)
     if args.merge:
         old = json.loads(Path(args.merge).read_text())
         # Rows of a dataset in both runs are concatenated (earlier run first).

@@ -141,27 +141,29 @@ class FitResult:
         return self.mesh.F
 
 
-def isolated_points(P: np.ndarray, k: int = 8, factor: float = 3.0, subset=None, *, distances=None) -> np.ndarray:
+#: A point is isolated beyond this many times the median distance to the k-th neighbour.
+ISOLATION_FACTOR = 3.0
+
+
+def isolated_points(P: np.ndarray, k: int = 8, factor: float = ISOLATION_FACTOR, subset=None) -> np.ndarray:
     """Mask of points far from their ``k`` nearest neighbours (kd-tree): likely gross outliers.
 
     A point is isolated when its distance to its k-th neighbour exceeds ``factor`` times the
     median of that distance over all points (scans sample surfaces densely; outliers along rays
     or in the bounding box are sparse).  With ``subset`` (a boolean mask or indices) only those
     points are tested (against all of ``P``; the median over the subset) and the mask has the
-    subset's length.  ``distances`` (one per tested point), if already known, are those k-th
-    neighbour distances (no query).
+    subset's length.
     """
     from scipy.spatial import cKDTree
 
     Q = P if subset is None else P[subset]
     if P.shape[0] <= k or Q.shape[0] == 0:
         return np.zeros(Q.shape[0], bool)
-    if distances is None:
-        dk = cKDTree(P).query(Q, k=k + 1, workers=-1)[0][:, -1]
-    else:
-        dk = np.asarray(distances, dtype=np.float64)
-        if dk.shape != (Q.shape[0],):
-            raise InputError(f"distances: expected shape ({Q.shape[0]},), got {dk.shape}")
+    return _far_from_neighbours(cKDTree(P).query(Q, k=k + 1, workers=-1)[0][:, -1], factor)
+
+
+def _far_from_neighbours(dk: np.ndarray, factor: float = ISOLATION_FACTOR) -> np.ndarray:
+    """:func:`isolated_points`' rule on the k-th neighbour distances ``dk`` of the tested points."""
     return dk > factor * np.median(dk)
 
 

@@ -282,23 +282,21 @@ def splat_normals(points, normals, areas, shape, origin, spacing) -> np.ndarray:
     return np.concatenate(out)
 
 
-def point_areas(points, k: int = 10, *, distances=None) -> np.ndarray:
+def point_areas(points, k: int = 10) -> np.ndarray:
     """Surface area per sample ``pi r_k^2 / k`` from the distance ``r_k`` to its k-th neighbour.
 
     Clipped to [1/4, 4] x the median so a sparse outlier does not weigh like a patch.
-    ``distances : (n,)``, if already known, are the ``r_k`` (no kd-tree query).
     """
     from scipy.spatial import cKDTree
 
     P = as_points(points)
     if P.shape[0] <= k:
         raise InputError(f"points: need more than {k} points to estimate their spacing, got {P.shape[0]}")
-    if distances is None:
-        r = cKDTree(P).query(P, k=k + 1, workers=-1)[0][:, -1]
-    else:
-        r = np.asarray(distances, dtype=np.float64)
-        if r.shape != (P.shape[0],):
-            raise InputError(f"distances: expected shape ({P.shape[0]},), got {r.shape}")
+    return _areas_from_distances(cKDTree(P).query(P, k=k + 1, workers=-1)[0][:, -1], k)
+
+
+def _areas_from_distances(r: np.ndarray, k: int) -> np.ndarray:
+    """:func:`point_areas` from the k-th neighbour distances ``r``."""
     a = np.pi * r**2 / k
     med = np.median(a)
     return np.clip(a, 0.25 * med, 4.0 * med)
@@ -319,15 +317,15 @@ def dense_samples(points, k_isolated: int = 8, k_area: int = 10):
     """
     from scipy.spatial import cKDTree
 
-    from .fit import isolated_points
+    from .fit import _far_from_neighbours, isolated_points
 
     P = as_points(points)
-    k = max(int(k_isolated), int(k_area))
-    if P.shape[0] <= k:
-        return ~isolated_points(P, int(k_isolated)), None
-    d = cKDTree(P).query(P, k=k + 1, workers=-1)[0]
-    keep = ~isolated_points(P, int(k_isolated), distances=d[:, int(k_isolated)])
-    return keep, point_areas(P[keep], int(k_area), distances=d[keep, int(k_area)])
+    ki, ka = int(k_isolated), int(k_area)
+    if P.shape[0] <= max(ki, ka):
+        return ~isolated_points(P, ki), None
+    d = cKDTree(P).query(P, k=max(ki, ka) + 1, workers=-1)[0]
+    keep = ~_far_from_neighbours(d[:, ki])
+    return keep, _areas_from_distances(d[keep, ka], ka)
 
 
 def _oriented_samples(points, normals, areas=None):

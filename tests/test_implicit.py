@@ -172,8 +172,6 @@ def test_dense_samples_is_one_query_for_strays_and_areas():
     assert np.allclose(a, point_areas(Q[keep]))
     keep_few, a_few = dense_samples(Q[:8])  # too few to measure areas: the template says why
     assert keep_few.shape == (8,) and a_few is None
-    with pytest.raises(InputError, match="distances"):
-        point_areas(P, distances=np.ones(3))
 
 
 def test_indicator_field_takes_precomputed_areas():
