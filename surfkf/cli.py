@@ -78,6 +78,15 @@ def _resolution(text: str) -> float:
     return int(v) if v >= 1 else v
 
 
+def _smoothing(text: str):
+    if text == "auto":
+        return text
+    try:
+        return _positive_float(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a length in metres (> 0) or 'auto', got {text!r}") from None
+
+
 def _add_model_options(p: argparse.ArgumentParser, command: str = "fuse") -> None:
     p.add_argument("--template", default="auto",
                    help="auto (all-round data: the closed level set of an implicit fit to the oriented points; "
@@ -85,14 +94,20 @@ def _add_model_options(p: argparse.ArgumentParser, command: str = "fuse") -> Non
                         "kept) [default: auto]")
     p.add_argument("--resolution", type=_resolution, default=None,
                    help="template vertex count (>= 1) or vertex spacing in metres (< 1) "
-                        f"[default: follows the data density, ~{16 if command == 'fit' else 8} points per vertex]")
+                        f"[default: follows the data density, ~{24 if command == 'fit' else 8} points per vertex]")
     p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate",
                    help="smoothness energy (Appendix A) [default: thin-plate]")
-    p.add_argument("--smoothing", type=_positive_float, default=None,
-                   help="smoothing length in metres: the prior weight is set so that it balances the data at "
-                        "this wavelength [default: the template's mean edge length"
-                        + ("; for a template the command builds at the default resolution, that of a mesh with ~8 "
-                           "points per vertex]" if command == "fit" else "]"))
+    if command == "fit":
+        p.add_argument("--smoothing", type=_smoothing, default=None,
+                       help="smoothing length in metres (the prior weight is set so that it balances the data at "
+                            "this wavelength), or auto: chosen from the data by Stein's unbiased risk estimate "
+                            "around the mean edge of a mesh with ~8 points per vertex [default: auto for a "
+                            "template the command builds at the default resolution, else the template's mean "
+                            "edge length]")
+    else:
+        p.add_argument("--smoothing", type=_positive_float, default=None,
+                       help="smoothing length in metres: the prior weight is set so that it balances the data at "
+                            "this wavelength [default: the template's mean edge length]")
     p.add_argument("--sigma", type=_positive_float, default=None,
                    help="range noise standard deviation in metres [default: the manifest's, else 0.001]")
     p.add_argument("--measurement", choices=("spring", "slippery", "point-to-plane"), default=None,
@@ -255,9 +270,7 @@ def _cmd_fit(args) -> int:
 
     smoothing = args.smoothing
     if smoothing is None and args.resolution is None and not isinstance(template, str):
-        from .prior import default_smoothing
-
-        smoothing = default_smoothing(template, P.shape[0])  # as fit_surface's own default template
+        smoothing = "auto"  # as for fit_surface's own default template
     res = fit_surface(
         P, s, template, resolution=args.resolution, prior=args.prior, smoothing=smoothing,
         measurement=args.measurement or "spring", outliers=args.outliers,

@@ -369,7 +369,7 @@ def fit_surface(
     *,
     resolution=None,
     prior: str = "thin-plate",
-    smoothing: float | None = None,
+    smoothing=None,
     measurement: str = "spring",
     outliers="auto",
     origins=None,
@@ -392,14 +392,17 @@ def fit_surface(
         Initial surface (see :mod:`surfkf.templates`).
     resolution : int or float, optional
         Template vertex count (>= 1) or edge length in metres (< 1); default follows the data
-        density (about ``FIT_POINTS_PER_VERTEX`` = 16 points per vertex).
+        density (about ``FIT_POINTS_PER_VERTEX`` = 24 points per vertex).
     prior : {'thin-plate', 'membrane'}
         Smoothness energy on the positions (Appendix A).
-    smoothing : float, optional
-        Smoothing length ``ell`` in metres (see :func:`surfkf.prior.smoothness_weight`);
-        default: the template's mean edge length, or for a template built here at the default
-        resolution the mean edge of a mesh with 8 points per vertex
-        (:func:`surfkf.prior.default_smoothing`).
+    smoothing : float, 'auto' or None
+        Smoothing length ``ell`` in metres (see :func:`surfkf.prior.smoothness_weight`), or
+        ``'auto'``: chosen from the data where the objective is frozen, by Stein's unbiased risk
+        estimate over a geometric grid of lengths around the mean edge of a mesh with 8 points
+        per vertex (:func:`surfkf.prior.default_smoothing`; see
+        :mod:`surfkf.smoothing_selection`; the choice is in ``settings['smoothing_selection']``).
+        Default (None): ``'auto'`` for a template built here at the default resolution,
+        otherwise the template's mean edge length.
     measurement : {'spring', 'point-to-plane', 'slippery'}
         Fixed-attachment springs at the closest point (monotone MM iteration), point-to-plane
         springs, or slippery springs (eqs. 36-37: the attachment marginalized over nearby
@@ -493,10 +496,15 @@ def fit_surface(
     tmpl = make_template(template, P, resolution=resolution, origins=origins)
     mesh = tmpl
     K = prior_stiffness(tmpl, prior)
-    if smoothing is not None:
+    if isinstance(smoothing, str) and smoothing != "auto":
+        raise InputError(f"smoothing: expected a length in metres, 'auto' or None, got {smoothing!r}")
+    select = smoothing == "auto" or (smoothing is None and built)
+    if select:
+        ell = default_smoothing(tmpl, P.shape[0])
+    elif smoothing is not None:
         ell = as_positive(smoothing, "smoothing")
     else:
-        ell = default_smoothing(tmpl, P.shape[0]) if built else tmpl.mean_edge_length
+        ell = tmpl.mean_edge_length
     data = _DataModel(P, s, measurement, outliers, tmpl.n_vertices)
     result = FitResult(mesh, tmpl, settings=dict(
         template=template if isinstance(template, str) else "mesh", n_vertices=tmpl.n_vertices,
@@ -515,6 +523,28 @@ def fit_surface(
         return solver.solve(b, rtol=tol)
 
     edge = tmpl.mean_edge_length
+
+    def choose_smoothing(mesh, meas, Ap, bp, Ep, Ad, bd):
+        """Once, where the objective freezes: the data-driven smoothing length (``select``).
+
+        Returns the prior terms rescaled to the chosen weight.
+        """
+        nonlocal lam, ell, select
+        from .calibration import _normal_residuals
+        from .smoothing_selection import select_smoothing
+
+        select = False
+        att = data.last[1] if data.last is not None and data.last[0] is mesh else None
+        r, _ = _normal_residuals(P, mesh, att)
+        choice = select_smoothing(Ap / lam, bp / lam, Ad, bd, meas.H, meas.Rinv, lam, prior_order(prior), r,
+                                  data.noise_levels(), floor=_with_floor)
+        scale = choice.lam / lam
+        lam, ell = choice.lam, ell * choice.factor
+        result.settings["smoothing_selection"] = dict(
+            factor=choice.factor, factors=choice.factors.tolist(), risk=choice.risk.tolist(),
+            gamma=choice.gamma.tolist(), noise_scale=choice.noise_scale)
+        return Ap * scale, bp * scale, Ep * scale
+
     rays = U is not None and measurement != "slippery" and max_iterations > 0
     frozen_at = None
     lam = None
@@ -541,6 +571,8 @@ def fit_surface(
                 data.frozen = True  # the sensor model of the first MM iteration stays fixed
             Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
             Ad, bd = meas.normal_equations()
+            if select and frozen_at is not None:
+                Ap, bp, Ep = choose_smoothing(mesh, meas, Ap, bp, Ep, Ad, bd)
             E = Ep + E_data
             if it == 0:
                 result.energy.append(E)
@@ -611,6 +643,8 @@ def fit_surface(
             meas, E_data, inlier = data.terms(mesh, N)
             Ap, bp, Ep = offset_prior(K, mesh.V, N, lam)
             Ad, bd = meas.normal_equations()
+            if select:
+                Ap, bp, Ep = choose_smoothing(mesh, meas, Ap, bp, Ep, Ad, bd)
             delta, info = solve(_with_floor(Ap + Ad), bp + bd, rtol)
             step_rms = float(np.sqrt(np.mean(delta**2)))
             steps.append(step_rms)

@@ -435,8 +435,9 @@ def test_fit_association_rays_or_closest_points(tmp_path):
 
 
 def test_fit_default_template_and_smoothing(tmp_path):
-    # the command's own template has ~16 points per vertex and the smoothing of an 8-per-vertex mesh,
-    # as fit_surface's own default templates (surfkf.prior.default_smoothing)
+    # the command's own template has ~24 points per vertex; the smoothing starts at that of an
+    # 8-per-vertex mesh and is chosen from the data (surfkf.smoothing_selection), as for
+    # fit_surface's own default templates
     from surfkf.shapes import blob
     from surfkf.simulate import Intrinsics, static_sequence, write_sequence
 
@@ -447,7 +448,15 @@ def test_fit_default_template_and_smoothing(tmp_path):
     run("fit", man, "-o", tmp_path / "fit.ply", "--no-variance", "--report", rep_path, "--quiet", check=0)
     st = json.loads(rep_path.read_text())["settings"]
     n, m = st["n_vertices"], st["n_points"]
-    assert m / n == pytest.approx(16.0, rel=0.1)
+    assert m / n == pytest.approx(24.0, rel=0.1)
     out = read_mesh_data(tmp_path / "fit.ply")
     edge = np.linalg.norm(out.V[out.F[:, [1, 2, 0]]] - out.V[out.F], axis=2).mean()
-    assert st["smoothing"] == pytest.approx(edge * np.sqrt(8.0 * n / m), rel=0.1)  # about edge / sqrt(2)
+    factor = st["smoothing_selection"]["factor"]
+    assert st["smoothing"] / factor == pytest.approx(edge * np.sqrt(8.0 * n / m), rel=0.1)  # about edge / sqrt(3)
+    fixed = tmp_path / "fixed.json"
+    run("fit", man, "-o", tmp_path / "fixed.ply", "--no-variance", "--report", fixed, "--quiet",
+        "--smoothing", "0.004", check=0)
+    st = json.loads(fixed.read_text())["settings"]
+    assert st["smoothing"] == 0.004 and "smoothing_selection" not in st
+    p = run("fit", man, "-o", tmp_path / "x.ply", "--smoothing", "gcv")
+    assert p.returncode == 2 and "'auto'" in p.stderr and "Traceback" not in p.stderr
