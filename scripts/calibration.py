@@ -146,14 +146,13 @@ def one_case(obj, sigma, resolution, kind, seed, with_cal=True):
     T = cli_template(kind, P, origins, sigma, resolution)
     smoothing = None
     if resolution is None and not kind.startswith("fuse"):  # as `surfkf fit` with its own template
-        smoothing = "auto"
+        from surfkf.prior import default_smoothing
+
+        smoothing = default_smoothing(T, sum(map(len, P)))
     est, V, F = estimate(kind, P, T, sigma, seq, smoothing)
     seconds = time.perf_counter() - t0
     var = est.normal_variance()
-    # the noise-free reference starts from the same template, with the same smoothing length (its
-    # data would choose none): its error is the bias of the pipeline
-    if smoothing == "auto":
-        smoothing = est.settings["smoothing"]
+    # the noise-free reference starts from the same template: its error is the bias of the pipeline
     _, V0, _ = estimate(kind, P0, T, sigma, seq0, smoothing)
     e = signed_distances(V, Vt, Ft)
     e0 = signed_distances(V0, Vt, Ft) if V0.shape == V.shape else np.zeros_like(e)

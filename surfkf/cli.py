@@ -94,16 +94,17 @@ def _add_model_options(p: argparse.ArgumentParser, command: str = "fuse") -> Non
                         "kept) [default: auto]")
     p.add_argument("--resolution", type=_resolution, default=None,
                    help="template vertex count (>= 1) or vertex spacing in metres (< 1) "
-                        f"[default: follows the data density, ~{24 if command == 'fit' else 8} points per vertex]")
+                        f"[default: follows the data density, ~{16 if command == 'fit' else 8} points per vertex]")
     p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate",
                    help="smoothness energy (Appendix A) [default: thin-plate]")
     if command == "fit":
         p.add_argument("--smoothing", type=_smoothing, default=None,
                        help="smoothing length in metres (the prior weight is set so that it balances the data at "
                             "this wavelength), or auto: chosen from the data by Stein's unbiased risk estimate "
-                            "around the mean edge of a mesh with ~8 points per vertex [default: auto for a "
-                            "template the command builds at the default resolution, else the template's mean "
-                            "edge length]")
+                            "around the default (more accurate on dense all-round scans; its variance is not yet "
+                            "calibrated) [default: for a template the command builds at the default resolution, "
+                            "the mean edge of a mesh with ~8 points per vertex, else the template's mean edge "
+                            "length]")
     else:
         p.add_argument("--smoothing", type=_positive_float, default=None,
                        help="smoothing length in metres: the prior weight is set so that it balances the data at "
@@ -270,7 +271,9 @@ def _cmd_fit(args) -> int:
 
     smoothing = args.smoothing
     if smoothing is None and args.resolution is None and not isinstance(template, str):
-        smoothing = "auto"  # as for fit_surface's own default template
+        from .prior import default_smoothing
+
+        smoothing = default_smoothing(template, P.shape[0])  # as fit_surface's own default template
     res = fit_surface(
         P, s, template, resolution=args.resolution, prior=args.prior, smoothing=smoothing,
         measurement=args.measurement or "spring", outliers=args.outliers,

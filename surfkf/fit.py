@@ -392,7 +392,7 @@ def fit_surface(
         Initial surface (see :mod:`surfkf.templates`).
     resolution : int or float, optional
         Template vertex count (>= 1) or edge length in metres (< 1); default follows the data
-        density (about ``FIT_POINTS_PER_VERTEX`` = 24 points per vertex).
+        density (about ``FIT_POINTS_PER_VERTEX`` = 16 points per vertex).
     prior : {'thin-plate', 'membrane'}
         Smoothness energy on the positions (Appendix A).
     smoothing : float, 'auto' or None
@@ -400,9 +400,11 @@ def fit_surface(
         ``'auto'``: chosen from the data where the objective is frozen, by Stein's unbiased risk
         estimate over a geometric grid of lengths around the mean edge of a mesh with 8 points
         per vertex (:func:`surfkf.prior.default_smoothing`; see
-        :mod:`surfkf.smoothing_selection`; the choice is in ``settings['smoothing_selection']``).
-        Default (None): ``'auto'`` for a template built here at the default resolution,
-        otherwise the template's mean edge length.
+        :mod:`surfkf.smoothing_selection`; the choice is in ``settings['smoothing_selection']``;
+        more accurate on dense all-round scans, but the calibrated variance is not yet
+        calibrated at the lengths it chooses, docs/benchmarks.md).  Default (None): for a
+        template built here at the default resolution the mean edge of a mesh with 8 points per
+        vertex, otherwise the template's mean edge length.
     measurement : {'spring', 'point-to-plane', 'slippery'}
         Fixed-attachment springs at the closest point (monotone MM iteration), point-to-plane
         springs, or slippery springs (eqs. 36-37: the attachment marginalized over nearby
@@ -498,8 +500,8 @@ def fit_surface(
     K = prior_stiffness(tmpl, prior)
     if isinstance(smoothing, str) and smoothing != "auto":
         raise InputError(f"smoothing: expected a length in metres, 'auto' or None, got {smoothing!r}")
-    select = smoothing == "auto" or (smoothing is None and built)
-    if select:
+    select = smoothing == "auto"
+    if select or (smoothing is None and built):
         ell = default_smoothing(tmpl, P.shape[0])
     elif smoothing is not None:
         ell = as_positive(smoothing, "smoothing")

@@ -27,12 +27,11 @@ __all__ = ["make_template", "sphere_template", "plane_template", "implicit_surfa
 
 #: Default data points per template vertex when the resolution follows the data.
 POINTS_PER_VERTEX = 8.0
-#: ... for :func:`surfkf.fit.fit_surface`, whose smoothing length starts at that of the
-#: POINTS_PER_VERTEX mesh (:func:`surfkf.prior.default_smoothing`) and is then chosen from the
-#: data (:mod:`surfkf.smoothing_selection`): the smoothing length, not the vertex spacing, sets
-#: its accuracy.  Measured with the chosen length (docs/benchmarks.md): 16 -> 24 points per
-#: vertex cost 0.000-0.003 mm on the benchmark objects and saved 15-25 % of the time.
-FIT_POINTS_PER_VERTEX = 24.0
+#: ... for :func:`surfkf.fit.fit_surface`, whose default smoothing length stays that of the
+#: POINTS_PER_VERTEX mesh (:func:`surfkf.prior.default_smoothing`): the smoothing length, not the
+#: vertex spacing, sets its accuracy (measured: half the vertices, the same surfaces to within
+#: 3 %, docs/benchmarks.md).
+FIT_POINTS_PER_VERTEX = 16.0
 #: Points the command line's fit template is built from, per template vertex (at most): 12 per
 #: cell of its grid where the count sets the grid, three times the fewest the grid allows
 #: (:func:`surfkf.implicit.implicit_template`).

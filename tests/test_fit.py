@@ -264,20 +264,21 @@ def test_default_resolution_and_smoothing_of_the_fit():
     assert default_smoothing(T, n) == pytest.approx(e)  # never above the mesh's own edge
     with pytest.raises(InputError, match="n_points"):
         default_smoothing(T, 0)
-    assert FIT_POINTS_PER_VERTEX == 3 * POINTS_PER_VERTEX
-    P = _sphere_points(2 * int(FIT_POINTS_PER_VERTEX) * 642)  # a 24-ppv target between levels 3 and 4
-    built = fit_surface(P, 5e-4, "sphere", smoothing="auto")
+    assert FIT_POINTS_PER_VERTEX == 2 * POINTS_PER_VERTEX
+    P = _sphere_points(2 * int(FIT_POINTS_PER_VERTEX) * 642)  # a 16-ppv target between levels 3 and 4
+    built = fit_surface(P, 5e-4, "sphere", max_iterations=2)
     Tb = built.template
-    sel = built.settings["smoothing_selection"]  # chosen from the data, on the grid around the start
     start = default_smoothing(Tb, P.shape[0])
+    assert built.settings["smoothing"] == pytest.approx(start)
     assert start < Tb.mean_edge_length  # the denser mesh's smoothing
-    assert built.settings["smoothing"] == pytest.approx(start * sel["factor"])
+    assert "smoothing_selection" not in built.settings
+    auto = fit_surface(P, 5e-4, "sphere", smoothing="auto")  # chosen from the data, on the grid around it
+    sel = auto.settings["smoothing_selection"]
+    assert auto.settings["smoothing"] == pytest.approx(start * sel["factor"])
     i = int(np.argmin(np.abs(np.array(sel["factors"]) - sel["factor"])))
     assert sel["factors"][i] == pytest.approx(sel["factor"]) and sel["risk"][i] == min(sel["risk"])
-    default = fit_surface(P, 5e-4, "sphere", max_iterations=2)  # the default for a template built here
-    assert "smoothing_selection" in default.settings or not default.converged
-    fixed = fit_surface(P, 5e-4, "sphere", smoothing=start, max_iterations=2)  # a length given: no choice
-    assert fixed.settings["smoothing"] == start and "smoothing_selection" not in fixed.settings
+    assert auto.settings["prior_weight"] == pytest.approx(
+        built.settings["prior_weight"] * sel["factor"] ** 4, rel=0.05)  # thin plate: lam ~ ell^4
     given = fit_surface(P, 5e-4, Tb, max_iterations=2)  # a mesh given keeps its own edge
     assert given.settings["smoothing"] == pytest.approx(Tb.mean_edge_length)
     assert "smoothing_selection" not in given.settings
