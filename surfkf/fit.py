@@ -400,7 +400,8 @@ def fit_surface(
         ``'auto'``: chosen from the data where the objective is frozen, by Stein's unbiased risk
         estimate over a geometric grid of lengths around the mean edge of a mesh with 8 points
         per vertex (:func:`surfkf.prior.default_smoothing`; see
-        :mod:`surfkf.smoothing_selection`; the choice is in ``settings['smoothing_selection']``;
+        :mod:`surfkf.smoothing_selection`; the choice is in ``settings['smoothing_selection']``,
+        absent if the objective never froze, e.g. the iterations ran out while adapting;
         more accurate on dense all-round scans, but the calibrated variance is not yet
         calibrated at the lengths it chooses, docs/benchmarks.md).  Default (None): for a
         template built here at the default resolution the mean edge of a mesh with 8 points per
@@ -544,7 +545,7 @@ def fit_surface(
         lam, ell = choice.lam, ell * choice.factor
         result.settings["smoothing_selection"] = dict(
             factor=choice.factor, factors=choice.factors.tolist(), risk=choice.risk.tolist(),
-            gamma=choice.gamma.tolist(), noise_scale=choice.noise_scale)
+            gamma=choice.gamma.tolist(), noise_scale=choice.noise_scale if np.isfinite(choice.noise_scale) else None)
         return Ap * scale, bp * scale, Ep * scale
 
     rays = U is not None and measurement != "slippery" and max_iterations > 0
@@ -702,6 +703,7 @@ def fit_surface(
         if not fast_settled:
             # The correction: from the closest-point fit (or the surface where the iterations ran out).
             closest = (mesh, Ap, Ad, data.noise_levels(), data.last)
+            closest_weight = (lam, ell, select)  # the correction may choose the smoothing
             if not data.use_all:  # stopped while adapting: one estimate of the sensor model, then fixed
                 data.finish_adapting()
             data.frozen = True
@@ -712,6 +714,8 @@ def fit_surface(
                 # mm, tests/test_fit.py): the crossings are not a small correction there; keep
                 # the closest-point fit, with its sensor model and attachments.
                 mesh, Ap, Ad, data_sigma, data.last = closest
+                lam, ell, select = closest_weight  # the system above was built with these
+                result.settings.pop("smoothing_selection", None)
                 result.settings["ray_steps"], result.settings["ray_kept"] = 0, False
             else:
                 if not settled:  # the posterior system at the final surface and ray attachments

@@ -149,6 +149,16 @@ def select_smoothing(A_p1, b_p1, A_d, b_d, H, Rinv, lam0: float, order: int, res
             or np.shape(b_p1) != (n,) or np.shape(b_d) != (n,):
         raise InputError(f"select_smoothing: inconsistent shapes A_p1 {A_p1.shape}, b_p1 {np.shape(b_p1)}, "
                          f"A_d {A_d.shape}, b_d {np.shape(b_d)}, H {H.shape}, Rinv {Rinv.shape}")
+    if not (np.all(np.isfinite(Rinv)) and np.all(Rinv >= 0)):
+        raise InputError("Rinv: expected finite stiffnesses >= 0")
+    if not (np.all(np.isfinite(b_p1)) and np.all(np.isfinite(b_d))):
+        raise InputError("b_p1, b_d: expected finite forces")
+    if np.ndim(sigma) != 0 and np.shape(sigma) != np.shape(residuals):
+        raise InputError(f"sigma: expected a scalar or the shape of residuals {np.shape(residuals)}, "
+                         f"got {np.shape(sigma)}")
+    for name, value, least in (("n_probes", n_probes, 1), ("max_steps", max_steps, 0)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise InputError(f"{name}: expected an integer >= {least}, got {value!r}")
     rng = np.random.default_rng(rng)
     # Rademacher probes in the measurement space: y = H^T R^-1/2 z has covariance A_d.
     Y = np.asarray(H.T @ (np.sqrt(Rinv)[:, None] * rademacher((H.shape[0], n_probes), rng)))
@@ -169,7 +179,7 @@ def select_smoothing(A_p1, b_p1, A_d, b_d, H, Rinv, lam0: float, order: int, res
             table[k] = v
 
     with ThreadPoolExecutor(max_workers=2) as pool:
-        run(pool, [0, 1])
+        run(pool, [0, 1] if max_steps >= 1 else [0])
         if table[0] is None:
             return SmoothingChoice(1.0, float(lam0), np.ones(1), np.zeros(1), np.zeros(1), float("nan"))
         s = noise_scale(residuals, sigma, min(table[0][1], 0.5 * np.size(residuals)))
@@ -178,9 +188,10 @@ def select_smoothing(A_p1, b_p1, A_d, b_d, H, Rinv, lam0: float, order: int, res
             v = table.get(step)
             return np.inf if v is None else v[0] + 2.0 * s * s * v[1]
 
-        direction = 1 if risk(1) < risk(0) else -1
+        direction = 1 if max_steps >= 1 and risk(1) < risk(0) else -1
         edge = 1 if direction == 1 else 0  # the last step evaluated in the downhill direction
-        while abs(edge) < max_steps and risk(edge) <= risk(edge - direction):  # still downhill there
+        # still downhill at the edge (a length that could not be factored ends the search)
+        while abs(edge) < max_steps and np.isfinite(risk(edge)) and risk(edge) <= risk(edge - direction):
             run(pool, [edge + direction, edge + 2 * direction])
             edge = direction * min(abs(edge) + 2, max_steps)
     steps = sorted(k for k, v in table.items() if v is not None)

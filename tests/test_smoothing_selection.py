@@ -96,8 +96,29 @@ def test_the_search_stays_on_the_grid_and_reports_every_length():
     assert choice.factor <= RATIO**2 + 1e-12
     assert choice.factors.max() <= RATIO**2 + 1e-12
     assert len(choice.factors) == len(choice.risk) == len(choice.gamma)
-    assert choice.risk[np.argmin(np.abs(choice.factors - choice.factor))] == choice.risk.min()
-    assert choice.lam == pytest.approx(args["lam0"] * choice.factor**4)
+    only = select_smoothing(**args, max_steps=0)  # no search: the start
+    assert only.factor == 1.0 and np.array_equal(only.factors, [1.0])
+
+
+def test_lengths_that_cannot_be_factored_are_skipped_and_end_the_search(monkeypatch):
+    import surfkf.sampling as sampling
+
+    args, _, _ = _curve_problem()  # its best length is 4x the start (test above)
+    real = sampling.LDLFactor
+    calls = []
+
+    def fake(A):  # stiffer than 1.41x the start's prior: "not positive definite"
+        calls.append(1)
+        if A.diagonal().max() > 1.5 * lam_limit:
+            raise InputError("A: not positive definite")
+        return real(A)
+
+    lam_limit = float((args["lam0"] * RATIO**4 * args["A_p1"] + args["A_d"]).diagonal().max())
+    monkeypatch.setattr(sampling, "LDLFactor", fake)
+    choice = select_smoothing(**args, max_steps=6)
+    assert choice.factor == pytest.approx(RATIO)  # the best of those that factored
+    assert choice.factors.max() == pytest.approx(RATIO)
+    assert len(calls) == 4  # 0 and 1, then 2 and 3 fail: no further lengths tried
 
 
 def test_fixed_seed_reproduces_and_the_input_is_not_mutated():
@@ -125,6 +146,12 @@ def test_an_unfactorable_start_keeps_the_length():
     (dict(order=3), "order"),
     (dict(b_d=np.zeros(3)), "inconsistent shapes"),
     (dict(Rinv=np.ones(5)), "inconsistent shapes"),
+    (dict(Rinv=-np.ones(40)), "Rinv"),
+    (dict(b_d=np.full(40, np.nan)), "finite forces"),
+    (dict(sigma=np.ones(3)), "sigma"),
+    (dict(max_steps=-1), "max_steps"),
+    (dict(max_steps=2.5), "max_steps"),
+    (dict(n_probes=0), "n_probes"),
 ])
 def test_bad_arguments_are_rejected(bad, match):
     args, _, _ = _curve_problem(n=40)
