@@ -38,7 +38,7 @@ import scipy.sparse as sp
 
 from .errors import InputError
 
-__all__ = ["SmoothingChoice", "select_smoothing", "RATIO", "MAX_STEPS", "N_PROBES"]
+__all__ = ["SmoothingChoice", "select_smoothing", "rademacher", "RATIO", "MAX_STEPS", "N_PROBES"]
 
 #: Ratio of neighbouring candidate smoothing lengths.
 RATIO = float(np.sqrt(2.0))

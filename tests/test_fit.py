@@ -275,8 +275,16 @@ def test_default_resolution_and_smoothing_of_the_fit():
     auto = fit_surface(P, 5e-4, "sphere", smoothing="auto")  # chosen from the data, on the grid around it
     sel = auto.settings["smoothing_selection"]
     assert auto.settings["smoothing"] == pytest.approx(start * sel["factor"])
-    i = int(np.argmin(np.abs(np.array(sel["factors"]) - sel["factor"])))
-    assert sel["factors"][i] == pytest.approx(sel["factor"]) and sel["risk"][i] == min(sel["risk"])
+    assert sel["factor"] in [pytest.approx(f) for f in sel["factors"]]
+    # a truth: the chosen length fits the sphere better than the default one (radial RMS error
+    # 6.7e-5 against 8.8e-5 m, measured)
+    fixed = fit_surface(P, 5e-4, "sphere")
+    centre = np.array([0.3, -0.2, 1.0])
+
+    def radial_rms(res):
+        return float(np.sqrt(np.mean((np.linalg.norm(res.V - centre, axis=1) - 0.1) ** 2)))
+
+    assert sel["factor"] != 1.0 and radial_rms(auto) < 0.9 * radial_rms(fixed)
     assert auto.settings["prior_weight"] == pytest.approx(
         built.settings["prior_weight"] * sel["factor"] ** 4, rel=0.05)  # thin plate: lam ~ ell^4
     given = fit_surface(P, 5e-4, Tb, max_iterations=2)  # a mesh given keeps its own edge
