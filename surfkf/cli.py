@@ -94,7 +94,7 @@ def _add_model_options(p: argparse.ArgumentParser, command: str = "fuse") -> Non
                         "kept) [default: auto]")
     p.add_argument("--resolution", type=_resolution, default=None,
                    help="template vertex count (>= 1) or vertex spacing in metres (< 1) "
-                        f"[default: follows the data density, ~{16 if command == 'fit' else 8} points per vertex]")
+                        f"[default: follows the data density, ~{24 if command == 'fit' else 8} points per vertex]")
     p.add_argument("--prior", choices=("thin-plate", "membrane"), default="thin-plate",
                    help="smoothness energy (Appendix A) [default: thin-plate]")
     if command == "fit":

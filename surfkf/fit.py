@@ -103,7 +103,9 @@ class FitResult:
         exists (slippery springs) or the last assembly used the adaptation's subsample.
     data_sigma : (m,) float64
         Noise level of every point in that data term: the given ``sigma`` times the robust
-        sensor's inlier scale (eq. 35; 1 with ``outliers='off'``).  ``system``'s data part was
+        sensor's inlier scale (eq. 35; 1 with ``outliers='off'``), along the rays also times the
+        normal-noise factor of its incidence (:mod:`surfkf.incidence`, over its inlier mean:
+        ``sigma`` there is each return's noise along the normal).  ``system``'s data part was
         built with it, so it is what residuals are measured against
         (:func:`surfkf.calibration.calibrated_fit_variance`).
     points_digest : str or None
@@ -236,25 +238,62 @@ class _DataModel:
         self.toward = None  # (m, 3) directions toward the sensors: attach along the rays
         self.reach = None
         self.last = None  # (mesh, Attachment) of the last evaluation with every point
+        self.exponent = None  # along-ray noise exponent p of the ray phase (surfkf.incidence)
+        self.hold = False  # attach where the last evaluation did (see ray_iterations)
+        self.gain = None  # its per-point stiffness factors at the last evaluation
 
     def attach(self, mesh, P):
-        """Closest points, or (after :meth:`use_rays`) the crossings of the points' sensor rays."""
+        """Closest points, or (after :meth:`use_rays`) the crossings of the points' sensor rays
+        (then also which rows have one, else None); with :attr:`hold`, the last evaluation's
+        attachments (triangles and barycentric coordinates) on ``mesh``."""
+        if self.hold:
+            att = self.last[1]
+            return mesh.attachment_at(att.face, att.bary), None
         if self.toward is None or not self.use_all:
-            return mesh.closest_points(P)
-        return mesh.ray_points(P, self.toward, self.reach)[0]
+            return mesh.closest_points(P), None
+        return mesh.ray_points(P, self.toward, self.reach)
+
+    def _incidence(self, att, hit, r, inlier):
+        """Per-point stiffness factors ``(sigma / sigma_n)^2`` of the ray phase (None otherwise).
+
+        ``sigma_n = sigma cos^(1-p)`` is a return's noise along the normal
+        (:mod:`surfkf.incidence`); ``p`` is estimated with the sensor model (from the ray hits'
+        along-ray residuals ``r``, weighted by the inlier probabilities) and frozen with it.  The
+        factors are divided by their inlier mean then: the information, and so the meaning of the
+        prior weight that follows it, stays that of the sensor model (the MAP depends only on
+        the weights' ratios).
+        """
+        from .incidence import incidence_cosines, incidence_exponent, normal_noise_factor
+
+        if self.toward is None or not self.use_all:
+            self.gain = None
+            return None
+        if self.exponent is None:
+            cos = incidence_cosines(att.normals, self.toward)
+            w = np.ones_like(r) if inlier is None else inlier
+            self.exponent = incidence_exponent(r[hit], self.s[hit], cos[hit], w[hit])
+            f = normal_noise_factor(cos, self.exponent) ** -2.0
+            self.gain = f / (float(np.average(f, weights=w)) if w.sum() > 0 else 1.0)
+        return self.gain
 
     def noise_levels(self) -> np.ndarray:
         """``(m,)`` noise level of every point in the current data term (``sigma1 = scale sigma``
-        of the robust sensor, the given sigma of Gaussian springs)."""
+        of the robust sensor, the given sigma of Gaussian springs), along the normal in the ray
+        phase (:meth:`_incidence`)."""
+        g = 1.0 if self.gain is None else 1.0 / np.sqrt(self.gain)
         if self.model is None:
-            return self.s.copy()
+            return self.s * g
         used = self.s if self.use_all else self.s[self.sub]
-        return float(np.median(np.asarray(self.model.sigma1) / used)) * self.s
+        return float(np.median(np.asarray(self.model.sigma1) / used)) * self.s * g
 
     def use_rays(self, toward, reach) -> None:
         """From now on attach every point where its sensor ray crosses the surface (``None``:
         at its closest point again)."""
+        if toward is not None:
+            length = np.linalg.norm(toward, axis=1, keepdims=True)
+            toward = toward / np.where(length > 0, length, 1.0)
         self.toward, self.reach = toward, None if reach is None else float(reach)
+        self.exponent, self.gain = None, None
 
     def finish_adapting(self) -> None:
         """From now on: every point, and one more estimate of the sensor model, then fixed."""
@@ -281,14 +320,16 @@ class _DataModel:
             if slippery:
                 self.last = None
                 return self._slippery(mesh, N, P, s, None)
-            att = self.attach(mesh, P)
+            att, hit = self.attach(mesh, P)
             self.last = (mesh, att) if self.use_all else None
             make = spring_terms if self.kind == "spring" else point_to_plane_terms
             meas = make(mesh, P, s, att, N)
-            return _scaled(meas, wt), wt * meas.energy(), None
+            gain = self._incidence(att, hit, np.linalg.norm(P - att.points, axis=1), None)
+            E = wt * meas.energy()
+            return _scaled(meas, wt if gain is None else wt * gain), E, None
         from .robust import ContaminatedGaussian, estimate_parameters, robust_terms
 
-        att = self.attach(mesh, P)
+        att, hit = self.attach(mesh, P)
         self.last = (mesh, att) if self.use_all else None
         d = P - att.points
         r = np.linalg.norm(d, axis=1) if self.kind == "spring" else np.abs(np.einsum("mj,mj->m", att.normals, d))
@@ -306,7 +347,8 @@ class _DataModel:
             self.last = None
             return self._slippery(mesh, N, P, None, self.model)
         meas, st = robust_terms(mesh, P, self.model, att, N, kind=self.kind)
-        return _scaled(meas, wt), wt * st.energy, st.responsibilities
+        gain = self._incidence(att, hit, np.linalg.norm(d, axis=1), st.responsibilities)
+        return _scaled(meas, wt if gain is None else wt * gain), wt * st.energy, st.responsibilities
 
     def _slippery(self, mesh, N, P, s, model):
         """Slippery springs (eqs. 36-37), Gaussian or contaminated-Gaussian kernel."""
@@ -354,11 +396,9 @@ def _with_floor(A) -> sp.csr_matrix:
     return A + sp.diags(np.full(A.shape[0], 1e-12 * (A.diagonal().mean() + 1e-300)))
 
 
-def _scaled(meas, weight: float):
-    """The measurement with its stiffnesses multiplied by ``weight``."""
-    if weight == 1.0:
-        return meas
-    return type(meas)(meas.H, meas.Rinv * weight, meas.r)
+def _scaled(meas, weight):
+    """The measurement with its stiffnesses multiplied by ``weight`` (scalar or per point)."""
+    return meas if np.ndim(weight) == 0 and weight == 1.0 else meas.scaled(weight)
 
 
 @blas_single_threaded
@@ -392,7 +432,7 @@ def fit_surface(
         Initial surface (see :mod:`surfkf.templates`).
     resolution : int or float, optional
         Template vertex count (>= 1) or edge length in metres (< 1); default follows the data
-        density (about ``FIT_POINTS_PER_VERTEX`` = 16 points per vertex).
+        density (about ``FIT_POINTS_PER_VERTEX`` = 24 points per vertex).
     prior : {'thin-plate', 'membrane'}
         Smoothness energy on the positions (Appendix A).
     smoothing : float, 'auto' or None
@@ -461,9 +501,17 @@ def fit_surface(
     noise on the benchmark objects), with the sensor model estimated once from the ray residuals
     and the prior of the adaptation; points whose ray does not cross the surface within
     :data:`RAY_REACH_EDGES` edges (or :data:`RAY_REACH_SIGMAS` noise levels) keep their closest
-    point.  They go on while every step is at most :data:`RAY_CONTRACTION` of the one before,
-    until one is below ``STEP_TOL`` edges (settled: not taken, ``converged``), at most
-    :data:`RAY_ITERATIONS`.  If they do not settle so (a template still far from the data), the
+    point.  With the rays known, every spring is weighted by the noise its return has along the
+    surface normal, ``sigma cos(theta)^(1-p)`` at incidence ``theta`` (:mod:`surfkf.incidence`),
+    ``p`` (how the along-ray noise grows at grazing incidence) estimated with the sensor model
+    from the ray residuals and frozen with it (``settings['incidence_exponent']``): a constant
+    along-ray noise makes grazing returns the most precise (measured on 147k points of a torus:
+    chamfer 0.0495 -> 0.0403 mm with ``p`` 0.18 for the true 0; 0.96 for the true 1).
+    They go on while every step is at most :data:`RAY_CONTRACTION` of the one before, until
+    one is below ``STEP_TOL`` edges (settled: not taken, ``converged``) or the steps still to
+    come, at most ``step q / (1 - q)`` at the measured contraction ``q``, would be (taken; the
+    system is then assembled at the new surface with the points attached where they were), at
+    most :data:`RAY_ITERATIONS`.  If they do not settle so (a template still far from the data), the
     closest-point iterations run from the adapted surface as without ``toward``; then (also when
     the iterations ran out while adapting) at most :data:`RAY_CORRECTION_ITERATIONS` ray steps
     follow as a correction, kept if they settle or the last is at most :data:`RAY_CONTRACTION` of
@@ -634,10 +682,13 @@ def fit_surface(
     def ray_iterations(mesh, each_contracts: bool, max_steps: int):
         """Gauss-Newton steps on the ray attachments (sensor model and prior fixed).
 
-        Stops when settled (the converged step is below ``STEP_TOL`` edges: not taken, the
-        system is the one at ``mesh``) or, with ``each_contracts``, at the first step that is not
-        at most :data:`RAY_CONTRACTION` of the one before.  Returns the surface, its last
-        ``(Ap, Ad)`` (at ``mesh`` only when settled), the step sizes and whether it settled.
+        Stops when settled: the converged step is below ``STEP_TOL`` edges (not taken, the
+        system is the one at ``mesh``), or the steps contract by ``q <= RAY_CONTRACTION`` and
+        all later ones together, at most ``step q / (1 - q)``, would be (taken; the system is
+        then assembled at the new surface with the attachments held); or, with
+        ``each_contracts``, at the first step that is not at most :data:`RAY_CONTRACTION` of
+        the one before.  Returns the surface, its last ``(Ap, Ad)`` (at ``mesh`` only when
+        settled), the step sizes, whether it settled and how many steps it took.
         """
         steps = []
         for _ in range(max_steps):
@@ -656,17 +707,34 @@ def fit_surface(
                          solver_iterations=info.iterations, solver_method=info.method, lam=lam, phase="ray",
                          seconds=time.perf_counter() - t0)
             settled = info.converged and step_rms < STEP_TOL * edge
-            diverging = each_contracts and len(steps) > 1 and step_rms > RAY_CONTRACTION * steps[-2]
+            q = step_rms / steps[-2] if len(steps) > 1 and steps[-2] > 0 else np.inf
+            diverging = each_contracts and len(steps) > 1 and q > RAY_CONTRACTION
+            # Contracting by q per step, the steps after this one add up to at most
+            # step q / (1 - q) (a linearly convergent fixed-point iteration): below the
+            # tolerance, this step is the last one.
+            last = not settled and info.converged and q <= RAY_CONTRACTION and step_rms * q / (1.0 - q) < STEP_TOL * edge
             if settled or diverging:
                 stats["step_taken"] = False
             else:
                 mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
+            if last:
+                stats["remaining_bound"] = step_rms * q / (1.0 - q)
             result.iterations.append(stats)
             if callback is not None:
                 callback(stats["iteration"], mesh, stats)
+            if last:
+                # The posterior system at the new surface, its points attached where they were
+                # (moved with their triangles): the full re-attachment would move them by about
+                # q times the step, the same order as the bound.
+                data.hold = True
+                try:
+                    Ap, Ad = posterior_terms(mesh)
+                finally:
+                    data.hold = False
+                return mesh, Ap, Ad, steps, True, len(steps)
             if settled or diverging:
-                return mesh, Ap, Ad, steps, settled
-        return mesh, Ap, Ad, steps, False
+                return mesh, Ap, Ad, steps, settled, len(steps) - 1
+        return mesh, Ap, Ad, steps, False, len(steps)
 
     def posterior_terms(mesh):
         """``(Ap, Ad)`` at ``mesh`` with the current attachments and sensor model."""
@@ -693,9 +761,9 @@ def fit_surface(
             fast = ray_iterations(mesh, True, RAY_ITERATIONS)
             fast_settled = fast[4]
             if fast_settled:
-                mesh, Ap, Ad, steps, _ = fast
+                mesh, Ap, Ad, steps, _, taken = fast
                 result.converged = True
-                result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - 1, True
+                result.settings["ray_steps"], result.settings["ray_kept"] = taken, True
             else:
                 data.use_rays(None, None)  # closest points, with their own sensor model
                 data.frozen, data.model = False, None
@@ -708,12 +776,13 @@ def fit_surface(
                 data.finish_adapting()
             data.frozen = True
             data.use_rays(U, ray_reach(edge, s))
-            mesh, Ap, Ad, steps, settled = ray_iterations(mesh, False, RAY_CORRECTION_ITERATIONS)
+            mesh, Ap, Ad, steps, settled, taken = ray_iterations(mesh, False, RAY_CORRECTION_ITERATIONS)
             if not settled and len(steps) > 1 and steps[-1] > RAY_CONTRACTION * steps[0]:
                 # Not contracting (4 views of 64 x 48 pixels, a 642-vertex sphere: 0.48 then 0.30
                 # mm, tests/test_fit.py): the crossings are not a small correction there; keep
                 # the closest-point fit, with its sensor model and attachments.
                 mesh, Ap, Ad, data_sigma, data.last = closest
+                data.use_rays(None, None)
                 lam, ell, select = closest_weight  # the system above was built with these
                 result.settings.pop("smoothing_selection", None)
                 result.settings["ray_steps"], result.settings["ray_kept"] = 0, False
@@ -722,7 +791,7 @@ def fit_surface(
                     Ap, Ad = posterior_terms(mesh)
                 result.converged = result.converged and settled
                 # steps taken; the surface and system are the ray-attached ones even with none taken
-                result.settings["ray_steps"], result.settings["ray_kept"] = len(steps) - int(settled), True
+                result.settings["ray_steps"], result.settings["ray_kept"] = taken, True
     # The posterior system at the final surface and attachments (the last evaluation above).
     result.system = (Ap + Ad).tocsr()
     if data.last is not None and data.last[0] is mesh:
@@ -730,6 +799,7 @@ def fit_surface(
         result.points_digest = points_digest(P)
     result.data_sigma = data.noise_levels() if data_sigma is None else data_sigma
     result.settings["frozen_at"] = frozen_at
+    result.settings["incidence_exponent"] = data.exponent
     result.settings["smoothing"] = ell
     result.settings["prior_weight"] = lam
     result.mesh = mesh

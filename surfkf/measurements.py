@@ -22,15 +22,17 @@ normal equations ``H^T R^-1 H delta = H^T R^-1 r`` are the data part of eq. (12)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .face_assembly import assemble_face_blocks, sum_per_face
 from .surface import Attachment, TriMesh
 from .validate import as_points, as_sigma
 
-__all__ = ["Measurement", "position_springs", "spring_terms", "point_to_plane_terms"]
+__all__ = ["Measurement", "SpringMeasurement", "position_springs", "spring_terms", "point_to_plane_terms"]
 
 
 @dataclass
@@ -60,6 +62,10 @@ class Measurement:
         HtRi = (self.H.T.multiply(self.Rinv[None, :])).tocsr()
         return (HtRi @ self.H).tocsr(), HtRi @ self.r
 
+    def scaled(self, weight) -> "Measurement":
+        """The same rows with the stiffnesses multiplied by ``weight`` (a scalar or one per row)."""
+        return Measurement(self.H, self.Rinv * _factor(weight, self.Rinv.shape[0], "row"), self.r)
+
     def energy(self, delta=None) -> float:
         """``1/2 (r - H delta)^T R^-1 (r - H delta)`` (eq. 20)."""
         res = self.r if delta is None else self.r - self.H @ delta
@@ -68,6 +74,16 @@ class Measurement:
     @staticmethod
     def empty(n: int) -> "Measurement":
         return Measurement(sp.csr_matrix((0, n)), np.zeros(0), np.zeros(0))
+
+
+def _factor(weight, n: int, per: str):
+    """``weight`` as a scalar or an ``(n,)`` array of finite non-negative factors."""
+    w = np.asarray(weight, dtype=np.float64)
+    if w.ndim and w.shape != (n,):
+        raise InputError(f"weight: expected a scalar or one factor per {per} ({n},), got shape {w.shape}")
+    if not (np.isfinite(w).all() and (w >= 0).all()):
+        raise InputError("weight: expected finite factors >= 0")
+    return w if w.ndim else float(w)
 
 
 def _prepare(mesh: TriMesh, points, sigma, att: Attachment | None):
@@ -125,16 +141,71 @@ def spring_terms(mesh: TriMesh, points, sigma, att: Attachment | None = None, N=
     m = P.shape[0]
     if m == 0:
         return Measurement.empty(mesh.n_vertices)
-    cols = mesh.F[att.face]  # (m, 3)
-    # rows (i, c): sum_k b_ik N[cols_ik, c] delta_cols_ik
-    vals = att.bary[:, :, None] * N[cols]  # (m, 3 vertices, 3 coords)
-    rows = (np.arange(m)[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, axis=1)
-    H = sp.csr_matrix(
-        (vals.ravel(), (rows.ravel(), np.repeat(cols[:, :, None], 3, axis=2).ravel())),
-        shape=(3 * m, mesh.n_vertices),
-    )
-    r = (P - att.points).ravel()
-    return Measurement(H, np.repeat(1.0 / s**2, 3), r)
+    return SpringMeasurement(mesh, att.face, att.bary, N, 1.0 / s**2, P - att.points)
+
+
+class SpringMeasurement(Measurement):
+    """:func:`spring_terms`' rows, kept per point: ``H`` is formed only when asked for.
+
+    Row ``3 i + c`` is ``sum_k b_ik N[F[f_i, k], c] delta_k`` with residual ``d_ic`` and
+    stiffness ``w_i``.  Its normal equations are sums over the points of each triangle,
+
+        (H^T R^-1 H)_ab = sum_f sum_{i in f} w_i b_ia b_ib (N_a . N_b)
+        (H^T R^-1 r)_a  = sum_f N_a . sum_{i in f} w_i b_ia d_i
+
+    (``a, b`` the triangle's vertices), so they are assembled from per-triangle moments of the
+    barycentric weights (:mod:`surfkf.face_assembly`) without the ``9 m`` entries of ``H``.
+
+    Parameters
+    ----------
+    mesh : TriMesh
+        The attachment surface.
+    face : (m,) int64
+    bary : (m, 3) float64
+        Attachments (validated by :func:`spring_terms`).
+    N : (n, 3) float64
+        Offset directions.
+    stiffness : (m,) float64
+        ``1 / sigma_i^2`` per point.
+    d : (m, 3) float64
+        Residuals ``d_i - v(x_i)``.
+    """
+
+    def __init__(self, mesh: TriMesh, face, bary, N, stiffness, d):
+        self._mesh, self._face, self._bary, self._N = mesh, face, bary, N
+        self._w, self._d = np.asarray(stiffness, dtype=np.float64), d
+        self.Rinv = np.repeat(self._w, 3)
+        self.r = d.ravel()
+
+    @cached_property
+    def H(self) -> sp.csr_matrix:
+        m, cols = self._face.shape[0], self._mesh.F[self._face]  # (m, 3)
+        vals = self._bary[:, :, None] * self._N[cols]  # (m, 3 vertices, 3 coords)
+        rows = (np.arange(m)[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, axis=1)
+        return sp.csr_matrix(
+            (vals.ravel(), (rows.ravel(), np.repeat(cols[:, :, None], 3, axis=2).ravel())),
+            shape=(3 * m, self._mesh.n_vertices),
+        )
+
+    def scaled(self, weight) -> "SpringMeasurement":
+        """The same springs with the stiffnesses multiplied by ``weight`` (a scalar or one per point)."""
+        w = self._w * _factor(weight, self._w.shape[0], "point")
+        return SpringMeasurement(self._mesh, self._face, self._bary, self._N, w, self._d)
+
+    def normal_equations(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        mesh, b = self._mesh, self._bary
+        t = mesh.n_faces
+        wb = self._w[:, None] * b  # (m, 3)
+        # second moments sum w b_a b_b per triangle (symmetric: 6 of the 9)
+        q = np.column_stack([wb[:, 0] * b[:, 0], wb[:, 0] * b[:, 1], wb[:, 0] * b[:, 2],
+                             wb[:, 1] * b[:, 1], wb[:, 1] * b[:, 2], wb[:, 2] * b[:, 2]])
+        Q = sum_per_face(self._face, q, t)[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(t, 3, 3)
+        NF = self._N[mesh.F]  # (t, 3 vertices, 3 coords)
+        A = assemble_face_blocks(mesh.face_pairs, Q * np.einsum("fac,fbc->fab", NF, NF))
+        D = sum_per_face(self._face, wb[:, :, None] * self._d[:, None, :], t)  # (t, 3, 3): sum w b_a d
+        rhs = np.bincount(mesh.F.ravel(), weights=np.einsum("fac,fac->fa", D, NF).ravel(),
+                          minlength=mesh.n_vertices)
+        return A, rhs
 
 
 def point_to_plane_terms(mesh: TriMesh, points, sigma, att: Attachment | None = None, N=None) -> Measurement:

@@ -63,7 +63,7 @@ def default_smoothing(mesh: TriMesh, n_points: int) -> float:
 
     Edges scale as ``1 / sqrt(vertices)`` over a fixed area, so this is
     ``e sqrt(SMOOTHING_POINTS_PER_VERTEX n / n_points)`` for a mesh of ``n`` vertices and mean
-    edge ``e``.  The fit's default template has about twice the points per vertex
+    edge ``e``.  The fit's default template has about three times the points per vertex
     (:data:`surfkf.templates.FIT_POINTS_PER_VERTEX`) and keeps the smoothing of the denser mesh
     (``smoothing='auto'`` starts there, :mod:`surfkf.smoothing_selection`): the smoothing
     length, not the vertex spacing, sets the accuracy there.  (A user's coarse

@@ -116,8 +116,18 @@ class TriMesh:
         return int(self.F.shape[0])
 
     def with_vertices(self, V) -> "TriMesh":
-        """A new mesh with the same faces and new vertex positions."""
-        return TriMesh(V, self.F)
+        """A new mesh with the same faces and new vertex positions (topology caches shared)."""
+        mesh = TriMesh(V, self.F)
+        if "face_pairs" in self.__dict__ and mesh.n_vertices == self.n_vertices:
+            mesh.__dict__["face_pairs"] = self.__dict__["face_pairs"]
+        return mesh
+
+    @cached_property
+    def face_pairs(self):
+        """:class:`surfkf.face_assembly.FacePairPattern` of the faces (depends on ``F`` only)."""
+        from .face_assembly import face_pair_pattern
+
+        return face_pair_pattern(self.F, self.n_vertices)
 
     # Geometry delegates to the plain functions of surfkf.mesh_energy (cached, read-only).
     @cached_property
@@ -202,6 +212,18 @@ class TriMesh:
         res = self._scene.compute_closest_points(o3d.core.Tensor(P.astype(np.float32)))
         face = res["primitive_ids"].numpy().astype(np.int64)
         return self._attachment(face, _barycentric(res["primitive_uvs"].numpy()))
+
+    def attachment_at(self, face, bary) -> Attachment:
+        """The attachment at barycentric coordinates ``bary : (m, 3)`` in triangles
+        ``face : (m,)`` of this mesh, located in float64 (e.g. another mesh's attachments,
+        with the same faces, carried to this one)."""
+        face = np.asarray(face, dtype=np.int64)
+        bary = np.asarray(bary, dtype=np.float64)
+        if face.ndim != 1 or bary.shape != (face.shape[0], 3):
+            raise InputError(f"face, bary: expected shapes (m,) and (m, 3), got {face.shape} and {bary.shape}")
+        if face.size and (face.min() < 0 or face.max() >= self.n_faces):
+            raise InputError(f"face: expected triangle indices in [0, {self.n_faces}), got [{face.min()}, {face.max()}]")
+        return self._attachment(face, bary)
 
     def _attachment(self, face, bary) -> Attachment:
         """The attachment at ``bary`` in triangles ``face``, located in float64."""

@@ -30,8 +30,9 @@ POINTS_PER_VERTEX = 8.0
 #: ... for :func:`surfkf.fit.fit_surface`, whose default smoothing length stays that of the
 #: POINTS_PER_VERTEX mesh (:func:`surfkf.prior.default_smoothing`): the smoothing length, not the
 #: vertex spacing, sets its accuracy (measured: half the vertices, the same surfaces to within
-#: 3 %, docs/benchmarks.md).
-FIT_POINTS_PER_VERTEX = 16.0
+#: 3 %; a third, chamfer 0.039 -> 0.041 mm on 151k points of the peanut at 0.75x the time,
+#: docs/benchmarks.md).
+FIT_POINTS_PER_VERTEX = 24.0
 #: Points the command line's fit template is built from, per template vertex (at most): 12 per
 #: cell of its grid where the count sets the grid, three times the fewest the grid allows
 #: (:func:`surfkf.implicit.implicit_template`).

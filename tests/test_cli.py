@@ -435,7 +435,7 @@ def test_fit_association_rays_or_closest_points(tmp_path):
 
 
 def test_fit_default_template_and_smoothing(tmp_path):
-    # the command's own template has ~16 points per vertex and the smoothing of an 8-per-vertex mesh,
+    # the command's own template has ~24 points per vertex and the smoothing of an 8-per-vertex mesh,
     # as fit_surface's own default templates (surfkf.prior.default_smoothing); --smoothing auto
     # chooses it from the data around that (surfkf.smoothing_selection)
     from surfkf.shapes import blob
@@ -448,10 +448,10 @@ def test_fit_default_template_and_smoothing(tmp_path):
     run("fit", man, "-o", tmp_path / "fit.ply", "--no-variance", "--report", rep_path, "--quiet", check=0)
     st = json.loads(rep_path.read_text())["settings"]
     n, m = st["n_vertices"], st["n_points"]
-    assert m / n == pytest.approx(16.0, rel=0.1)
+    assert m / n == pytest.approx(24.0, rel=0.1)
     out = read_mesh_data(tmp_path / "fit.ply")
     edge = np.linalg.norm(out.V[out.F[:, [1, 2, 0]]] - out.V[out.F], axis=2).mean()
-    assert st["smoothing"] == pytest.approx(edge * np.sqrt(8.0 * n / m), rel=0.1)  # about edge / sqrt(2)
+    assert st["smoothing"] == pytest.approx(edge * np.sqrt(8.0 * n / m), rel=0.1)  # about edge / sqrt(3)
     assert "smoothing_selection" not in st
     auto = tmp_path / "auto.json"
     run("fit", man, "-o", tmp_path / "auto.ply", "--no-variance", "--report", auto, "--quiet",

@@ -264,8 +264,8 @@ def test_default_resolution_and_smoothing_of_the_fit():
     assert default_smoothing(T, n) == pytest.approx(e)  # never above the mesh's own edge
     with pytest.raises(InputError, match="n_points"):
         default_smoothing(T, 0)
-    assert FIT_POINTS_PER_VERTEX == 2 * POINTS_PER_VERTEX
-    P = _sphere_points(2 * int(FIT_POINTS_PER_VERTEX) * 642)  # a 16-ppv target between levels 3 and 4
+    assert FIT_POINTS_PER_VERTEX == 3 * POINTS_PER_VERTEX
+    P = _sphere_points(2 * int(FIT_POINTS_PER_VERTEX) * 642)  # a 1284-vertex target between levels 3 and 4
     built = fit_surface(P, 5e-4, "sphere", max_iterations=2)
     Tb = built.template
     start = default_smoothing(Tb, P.shape[0])
@@ -294,3 +294,30 @@ def test_default_resolution_and_smoothing_of_the_fit():
     assert chosen.settings["smoothing"] == pytest.approx(chosen.template.mean_edge_length)
     with pytest.raises(InputError, match="smoothing"):
         fit_surface(P, 5e-4, "sphere", smoothing="gcv")
+
+
+@pytest.mark.parametrize("incidence", [False, True])
+def test_ray_springs_are_weighted_by_their_noise_along_the_normal(incidence, monkeypatch):
+    # Along-ray noise sigma reaches the surface as sigma cos(theta): grazing returns are the most
+    # precise, and weighting them so (surfkf.incidence) lowers the error.  When the noise is
+    # sigma / cos(theta) instead (constant along the normal), the estimated exponent says so
+    # and the weights stay about uniform.
+    import surfkf.incidence as inc
+
+    P, U = ray_scans(sigma=1e-3, incidence=incidence)
+    T = TriMesh(*icosphere(4, 0.05))
+
+    def radial_rms(res):
+        return float(np.sqrt(np.mean((np.linalg.norm(res.V, axis=1) - 0.05) ** 2)))
+
+    weighted = fit_surface(P, 1e-3, T, toward=U)
+    p = weighted.settings["incidence_exponent"]
+    monkeypatch.setattr(inc, "normal_noise_factor", lambda cos, p: np.ones_like(np.asarray(cos, dtype=float)))
+    uniform = fit_surface(P, 1e-3, T, toward=U)
+    if incidence:  # measured: p 1.14, radial RMS 41.7 against 43.2 um
+        assert 0.8 < p < 1.35
+        assert radial_rms(weighted) < 1.05 * radial_rms(uniform)
+    else:  # measured: p 0.08, radial RMS 32.0 against 40.5 um
+        assert p < 0.3
+        assert radial_rms(weighted) < 0.85 * radial_rms(uniform)
+    assert weighted.converged and uniform.converged
