@@ -254,6 +254,13 @@ def test_sample_writes_samples_envelope_and_picture(tmp_path):
     assert_clean_failure(p, "INPUT")
 
 
+def _default_sigint():
+    """In the child before exec: SIGINT to its default, so that Python installs its handler even
+    when this run was started in the background (a non-interactive shell's ``&`` ignores SIGINT
+    in its children, and Python then leaves it ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_writes_checkpoint_and_exits_130(tmp_path):
     man = _long_manifest(tmp_path, 400)
     out = tmp_path / "int"
@@ -261,7 +268,8 @@ def test_ctrl_c_writes_checkpoint_and_exits_130(tmp_path):
     (out / "surface.ply").write_bytes(b"earlier")
     proc = subprocess.Popen([sys.executable, "-m", "surfkf", "fuse", str(man), "-o", str(out), "--resolution", "642",
                              "--checkpoint-every", "50", "--quiet", "--variance", "off"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     t0 = time.time()
     while not (out / "checkpoint.npz").exists() and time.time() - t0 < 120:  # into the frame loop
         time.sleep(0.01)
@@ -333,7 +341,7 @@ def test_interrupt_inside_exec_of_a_string_still_exits_130(tmp_path):
     # run with -m, as ``python -m surfkf`` is: that path ends in Py_RunMain, which checks the flag
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, "-m", "busy_cli"], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=120)
+                          timeout=120, preexec_fn=_default_sigint)
     assert proc.returncode == 130, (proc.returncode, proc.stderr)
     assert "interrupted" in proc.stderr
 
