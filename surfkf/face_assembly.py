@@ -20,7 +20,7 @@ from .errors import InputError
 __all__ = ["FacePairPattern", "face_pair_pattern", "assemble_face_blocks", "sum_per_face"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FacePairPattern:
     """CSR pattern of the vertex pairs that share a triangle, with each block entry's slot.
 
@@ -63,6 +63,8 @@ def face_pair_pattern(F, n_vertices: int) -> FacePairPattern:
     FacePairPattern
     """
     F = np.asarray(F, dtype=np.int64)
+    if isinstance(n_vertices, bool) or not isinstance(n_vertices, (int, np.integer)) or n_vertices < 1:
+        raise InputError(f"n_vertices: expected a positive integer, got {n_vertices!r}")
     n = int(n_vertices)
     if F.ndim != 2 or F.shape[1] != 3:
         raise InputError(f"F: expected shape (t, 3), got {F.shape}")
@@ -93,8 +95,10 @@ def sum_per_face(face, values, n_faces: int) -> np.ndarray:
     """
     values = np.asarray(values, dtype=np.float64)
     face = np.asarray(face, dtype=np.int64)
-    if face.shape != values.shape[:1]:
+    if values.ndim == 0 or face.shape != values.shape[:1]:
         raise InputError(f"face: expected shape {values.shape[:1]}, got {face.shape}")
+    if face.size and (face.min() < 0 or face.max() >= int(n_faces)):
+        raise InputError(f"face: expected triangle indices in [0, {int(n_faces)}), got [{face.min()}, {face.max()}]")
     tail = values.shape[1:]
     k = int(np.prod(tail)) if tail else 1
     idx = (face[:, None] * k + np.arange(k)).ravel()

@@ -93,19 +93,24 @@ class FitResult:
     converged : bool
         The iteration that produced ``mesh`` met its convergence test: the majorize-minimize
         iteration (closest points), or with ``toward`` the ray steps when they are kept
-        (``settings['ray_kept']``): their last step was below the tolerance.
+        (``settings['ray_kept']``): their last step was below the tolerance, or the steps still
+        to come were bounded below it (``remaining_bound`` in that step's statistics).
     system : (n, n) csr_matrix
         Posterior information of the normal offsets at ``mesh`` (prior plus linearized data
         term, eqs. 12, 31).
     attachment : surfkf.surface.Attachment or None
         Where every point was attached when ``system`` was assembled at ``mesh`` (closest points
-        or ray crossings), row ``i`` for point ``i`` as given; ``None`` where no single attachment
-        exists (slippery springs) or the last assembly used the adaptation's subsample.
+        or ray crossings; when the ray steps ended on the bound of the steps to come, the
+        crossings on the surface before the last step, carried to ``mesh`` with their triangles
+        and barycentric coordinates), row ``i`` for point ``i`` as given; ``None`` where no single
+        attachment exists (slippery springs) or the last assembly used the adaptation's subsample.
     data_sigma : (m,) float64
         Noise level of every point in that data term: the given ``sigma`` times the robust
-        sensor's inlier scale (eq. 35; 1 with ``outliers='off'``), along the rays also times the
-        normal-noise factor of its incidence (:mod:`surfkf.incidence`, over its inlier mean:
-        ``sigma`` there is each return's noise along the normal).  ``system``'s data part was
+        sensor's inlier scale (eq. 35; 1 with ``outliers='off'``), along the rays also times
+        ``g^-1/2`` with ``g`` the incidence factor of its crossing (:mod:`surfkf.incidence`;
+        ``cos^-2(1-p)`` over its inlier mean, 1 without a crossing): the noise along the normal up
+        to one common factor, which the calibrated variance estimates from the residuals
+        (:func:`surfkf.calibration.noise_scale`).  ``system``'s data part was
         built with it, so it is what residuals are measured against
         (:func:`surfkf.calibration.calibrated_fit_variance`).
     points_digest : str or None
@@ -257,23 +262,34 @@ class _DataModel:
         """Per-point stiffness factors ``(sigma / sigma_n)^2`` of the ray phase (None otherwise).
 
         ``sigma_n = sigma cos^(1-p)`` is a return's noise along the normal
-        (:mod:`surfkf.incidence`); ``p`` is estimated with the sensor model (from the ray hits'
-        along-ray residuals ``r``, weighted by the inlier probabilities) and frozen with it.  The
-        factors are divided by their inlier mean then: the information, and so the meaning of the
-        prior weight that follows it, stays that of the sensor model (the MAP depends only on
-        the weights' ratios).
+        (:mod:`surfkf.incidence`), ``theta`` between the point's ray and the normal where it is
+        attached: a crossing, or for a ray without one the closest point, whose residual is the
+        normal component of the same along-ray error (near the silhouettes of few views these
+        hold the edges of the seen region; measured on blob9 from 3 views: 0.064 mm, 0.072 with
+        them at factor 1, cosines clipped at 0.3).  ``p`` is estimated once, with the sensor model, from the along-ray
+        residuals ``r`` of the crossings within ``FIT_COS_MIN`` of head-on (weighted by the inlier
+        probabilities, the search reach accounted for), and the factors are frozen with it.
+        They are divided by their inlier mean: the information, and so the meaning of the prior
+        weight that follows it, stays the sensor model's (the MAP depends only on the weights'
+        ratios).  Rows without a ray keep factor 1; when the residuals cannot tell ``p``
+        (``nan``) the weights stay uniform.
         """
-        from .incidence import incidence_cosines, incidence_exponent, normal_noise_factor
+        from .incidence import COS_CLIP, FIT_COS_MIN, incidence_cosines, incidence_exponent, normal_noise_factor
 
         if self.toward is None or not self.use_all:
             self.gain = None
             return None
         if self.exponent is None:
-            cos = incidence_cosines(att.normals, self.toward)
+            raw = incidence_cosines(att.normals, self.toward, clip=1e-12)
             w = np.ones_like(r) if inlier is None else inlier
-            self.exponent = incidence_exponent(r[hit], self.s[hit], cos[hit], w[hit])
-            f = normal_noise_factor(cos, self.exponent) ** -2.0
-            self.gain = f / (float(np.average(f, weights=w)) if w.sum() > 0 else 1.0)
+            use = hit & (raw > FIT_COS_MIN)
+            self.exponent = incidence_exponent(r[use], self.s[use], raw[use], w[use], reach=self.reach)
+            self.gain = None
+            ray = np.linalg.norm(self.toward, axis=1) > 0  # rows without a ray keep factor 1
+            if np.isfinite(self.exponent) and float(w[ray].sum()) > 0:
+                f = normal_noise_factor(np.maximum(raw[ray], COS_CLIP), self.exponent) ** -2.0
+                self.gain = np.ones_like(r)
+                self.gain[ray] = f / (float(w[ray] @ f) / float(w[ray].sum()))
         return self.gain
 
     def noise_levels(self) -> np.ndarray:
@@ -506,7 +522,7 @@ def fit_surface(
     ``p`` (how the along-ray noise grows at grazing incidence) estimated with the sensor model
     from the ray residuals and frozen with it (``settings['incidence_exponent']``): a constant
     along-ray noise makes grazing returns the most precise (measured on 147k points of a torus:
-    chamfer 0.0495 -> 0.0403 mm with ``p`` 0.18 for the true 0; 0.96 for the true 1).
+    chamfer 0.0495 -> 0.0390 mm with ``p`` 0.07 for the true 0; 0.95 for the true 1).
     They go on while every step is at most :data:`RAY_CONTRACTION` of the one before, until
     one is below ``STEP_TOL`` edges (settled: not taken, ``converged``) or the steps still to
     come, at most ``step q / (1 - q)`` at the measured contraction ``q``, would be (taken; the
@@ -718,7 +734,7 @@ def fit_surface(
             else:
                 mesh = mesh.with_vertices(mesh.V + delta[:, None] * N)
             if last:
-                stats["remaining_bound"] = step_rms * q / (1.0 - q)
+                stats["step_taken"], stats["remaining_bound"] = True, step_rms * q / (1.0 - q)
             result.iterations.append(stats)
             if callback is not None:
                 callback(stats["iteration"], mesh, stats)
@@ -799,7 +815,8 @@ def fit_surface(
         result.points_digest = points_digest(P)
     result.data_sigma = data.noise_levels() if data_sigma is None else data_sigma
     result.settings["frozen_at"] = frozen_at
-    result.settings["incidence_exponent"] = data.exponent
+    p = data.exponent
+    result.settings["incidence_exponent"] = float(p) if p is not None and np.isfinite(p) else None
     result.settings["smoothing"] = ell
     result.settings["prior_weight"] = lam
     result.mesh = mesh

@@ -16,10 +16,15 @@ The spring stiffness of the measurement is ``1 / sigma_n^2`` (eq. 10: weights fr
 statistics): with ``p = 0`` a grazing return locates the surface *better* than a head-on one.
 
 ``p`` is a property of the sensor that the data reveal: the along-ray residuals' spread against
-``cos(theta)`` (:func:`incidence_exponent`, maximum likelihood).  Cosines are clipped at
-:data:`COS_CLIP` (72.5 degrees): beyond it the crossing of a ray moves along the surface by
-``tan(theta)`` times any offset, and the linearization with fixed barycentric attachments
-(eq. 31) is no longer a small correction.
+``cos(theta)`` (:func:`incidence_exponent`, maximum likelihood), measured on the returns within
+:data:`FIT_COS_MIN` of head-on (72.5 degrees; the estimate uses the surface being fitted, whose
+normals are least certain where the rays graze it).  The weights clip cosines at
+:data:`COS_CLIP` (78.5 degrees): beyond it the crossing of a ray moves along the surface by
+``tan(theta)`` (> 4.9) times any offset, and the linearization with fixed barycentric
+attachments (eq. 31) is no longer a small correction.  (Measured, chamfer of the default fit at
+clips 0.3 / 0.2 / 0.1: a thin slab of 146k points 0.066 / 0.062 / 0.058 mm, a torus of 147k
+0.0398 / 0.0390 / 0.0406, blob9 from 3 views 0.064 / 0.059 / 0.054, the torus with noise
+growing at grazing incidence 0.0535 / 0.0534 / 0.0534: 0.2 is better than 0.3 everywhere.)
 """
 
 from __future__ import annotations
@@ -28,10 +33,13 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["COS_CLIP", "EXPONENT_BOUNDS", "incidence_cosines", "incidence_exponent", "normal_noise_factor"]
+__all__ = ["COS_CLIP", "FIT_COS_MIN", "EXPONENT_BOUNDS", "incidence_cosines", "incidence_exponent", "normal_noise_factor"]
 
-#: Smallest ``|cos(theta)|`` used in the noise model (72.5 degrees from the normal).
-COS_CLIP = 0.3
+#: Smallest ``|cos(theta)|`` used in the noise model (78.5 degrees from the normal).
+COS_CLIP = 0.2
+
+#: Returns at a smaller ``|cos(theta)|`` (72.5 degrees) do not enter the estimate of ``p``.
+FIT_COS_MIN = 0.3
 
 #: Range of the along-ray noise exponent ``p`` searched by :func:`incidence_exponent`.
 EXPONENT_BOUNDS = (0.0, 2.0)
@@ -62,61 +70,120 @@ def incidence_cosines(normals, rays, clip: float = COS_CLIP) -> np.ndarray:
     return np.clip(np.abs(np.einsum("ij,ij->i", n, u)), float(clip), 1.0)
 
 
-def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUNDS) -> float:
+def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUNDS, *, reach=None,
+                       max_points: int = 10_000) -> float:
     """Maximum-likelihood ``p`` of the along-ray noise ``sigma_i a cos_i^-p``.
 
-    The along-ray residuals ``e_i`` are modelled as ``N(0, (a sigma_i cos_i^-p)^2)`` with an
-    unknown common scale ``a``; profiling ``a`` out leaves
+    The along-ray residuals ``e_i`` are modelled as ``N(0, tau_i^2)``, ``tau_i = a sigma_i
+    cos_i^-p``, with an unknown common scale ``a``.  Without ``reach``, profiling ``a`` out leaves
 
         NLL(p) = W log( sum_i w_i (e_i / sigma_i)^2 cos_i^(2p) / W ) - 2 p sum_i w_i log cos_i
 
-    (``W = sum w_i``), minimized over ``bounds``.
+    (``W = sum w_i``), convex in ``p``.  With ``reach`` a residual is seen only if
+    ``|e_i| <= reach`` (a ray that crosses the surface farther away is no crossing,
+    :meth:`surfkf.surface.TriMesh.ray_points`): each density is divided by
+    ``P(|e| <= reach) = erf(reach / (sqrt(2) tau_i))``, which matters where ``tau_i`` approaches
+    ``reach`` -- the grazing returns, whose loss alone would make ``p`` come out low -- and
+    ``(log a, p)`` are found together (L-BFGS-B, analytic gradient).
 
     Parameters
     ----------
     residuals : (m,) float64
         Along-ray residuals (signed or not).
     sigma : float or (m,) float64
-        Stated along-ray noise of each return (positive).
+        Stated along-ray noise of each return.
     cos : (m,) float64
-        Clipped incidence cosines (:func:`incidence_cosines`).
+        Incidence cosines in ``(0, 1]``.  Clipped cosines (:func:`incidence_cosines`) would
+        describe grazing returns by the clip's noise: pass the unclipped ones.
     weights : (m,) float64, optional
-        Inlier probabilities (default 1): outliers say nothing about the noise.
+        Inlier probabilities in ``[0, 1]`` (default 1): outliers say nothing about the noise.
     bounds : (float, float)
+    reach : float, optional
+        Largest ``|e|`` a residual can have (metres).
+    max_points : int
+        At most this many residuals enter (an even subsample: the estimate of two numbers).
 
     Returns
     -------
     p : float
-        ``bounds[0]`` when the cosines do not vary (nothing to learn).
+        ``nan`` when the data cannot tell (fewer than 16 usable residuals, one cosine for all,
+        no residual above zero): then nothing is known about the sensor's law.
     """
-    from scipy.optimize import minimize_scalar
+    from scipy.optimize import minimize, minimize_scalar
+    from scipy.special import erf
 
     e = np.asarray(residuals, dtype=np.float64).ravel()
     c = np.asarray(cos, dtype=np.float64).ravel()
+    if np.ndim(sigma) not in (0, 1) or (np.ndim(sigma) == 1 and np.shape(sigma) != e.shape):
+        raise InputError(f"sigma: expected a scalar or shape {e.shape}, got shape {np.shape(sigma)}")
     s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), e.shape)
     w = np.ones_like(e) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
     if c.shape != e.shape or w.shape != e.shape:
         raise InputError(f"residuals, cos, weights: expected equal shapes, got {e.shape}, {c.shape}, {w.shape}")
+    if not (np.all(np.isfinite(w)) and np.all((w >= 0) & (w <= 1))):
+        raise InputError("weights: expected probabilities in [0, 1]")
     lo, hi = (float(b) for b in bounds)
     if not lo < hi:
         raise InputError(f"bounds: expected (low, high) with low < high, got {bounds!r}")
+    if reach is not None and not (np.isfinite(reach) and reach > 0):
+        raise InputError(f"reach: expected a positive distance, got {reach!r}")
+    # rows that carry information; others (non-finite, sigma <= 0, weight 0) are left out
     ok = np.isfinite(e) & np.isfinite(c) & (c > 0) & (c <= 1) & np.isfinite(s) & (s > 0) & (w > 0)
-    e, c, s, w = e[ok], c[ok], s[ok], w[ok]
-    logc = np.log(c)
+    if reach is not None:
+        ok &= np.abs(e) <= reach
+    idx = np.flatnonzero(ok)
+    if idx.size > max_points:
+        idx = idx[np.linspace(0, idx.size - 1, int(max_points)).astype(np.int64)]
+    e, c, s, w = e[idx], c[idx], s[idx], w[idx]
+    logc = np.log(c) if c.size else c
     W = float(w.sum())
-    if e.size < 2 or W <= 0 or np.ptp(logc) < 1e-6:
-        return lo
     z2 = w * (e / s) ** 2
-    if not (z2 > 0).any():
-        return lo
+    if e.size < 16 or W <= 0 or np.ptp(logc) < 1e-6 or not (z2 > 0).any():
+        return float("nan")
     wlogc = float(w @ logc)
 
-    def nll(p):
+    def profiled(p):
         return W * np.log(float(z2 @ np.exp(2.0 * p * logc)) / W) - 2.0 * p * wlogc
 
-    return float(minimize_scalar(nll, bounds=(lo, hi), method="bounded", options=dict(xatol=1e-3)).x)
+    p0 = float(minimize_scalar(profiled, bounds=(lo, hi), method="bounded", options=dict(xatol=1e-3)).x)
+    if reach is None:
+        return p0
+    loga0 = 0.5 * np.log(float(z2 @ np.exp(2.0 * p0 * logc)) / W)
+
+    def nll(theta):
+        loga, p = theta
+        logt = loga + np.log(s) - p * logc  # log tau
+        t = np.exp(logt)
+        z = e / t
+        u = np.maximum(reach / t, 1e-12)
+        ef = np.maximum(erf(u / np.sqrt(2.0)), 1e-300)
+        f = float(w @ (logt + 0.5 * z * z + np.log(ef)))
+        # d/dlog tau of each term: 1 - z^2 - u T'(u), T = log erf(u / sqrt 2)
+        g = w * (1.0 - z * z - u * np.sqrt(2.0 / np.pi) * np.exp(-0.5 * u * u) / ef)
+        return f, np.array([g.sum(), -float(g @ logc)])
+
+    res = minimize(nll, np.array([loga0, p0]), jac=True, method="L-BFGS-B",
+                   bounds=[(None, None), (lo, hi)], options=dict(maxiter=100))
+    return float(res.x[1])
 
 
 def normal_noise_factor(cos, p: float) -> np.ndarray:
-    """``cos^(1 - p)``: a return's noise along the normal over its stated along-ray ``sigma``."""
-    return np.asarray(cos, dtype=np.float64) ** (1.0 - float(p))
+    """``cos^(1 - p)``: a return's noise along the normal over its stated along-ray ``sigma``.
+
+    Parameters
+    ----------
+    cos : (m,) float64
+        Incidence cosines in ``(0, 1]`` (clipped, :func:`incidence_cosines`).
+    p : float
+        Along-ray noise exponent (:func:`incidence_exponent`).
+
+    Returns
+    -------
+    (m,) float64
+    """
+    c = np.asarray(cos, dtype=np.float64)
+    if not (np.all(np.isfinite(c)) and np.all((c > 0) & (c <= 1))):
+        raise InputError("cos: expected cosines in (0, 1]")
+    if not np.isfinite(p):
+        raise InputError(f"p: expected a finite exponent, got {p!r}")
+    return c ** (1.0 - float(p))

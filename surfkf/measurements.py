@@ -172,13 +172,36 @@ class SpringMeasurement(Measurement):
     """
 
     def __init__(self, mesh: TriMesh, face, bary, N, stiffness, d):
-        self._mesh, self._face, self._bary, self._N = mesh, face, bary, N
-        self._w, self._d = np.asarray(stiffness, dtype=np.float64), d
-        self.Rinv = np.repeat(self._w, 3)
-        self.r = d.ravel()
+        face = np.asarray(face, dtype=np.int64)
+        m = face.shape[0] if face.ndim == 1 else -1
+        bary, N = np.asarray(bary, dtype=np.float64), np.asarray(N, dtype=np.float64)
+        w, d = np.asarray(stiffness, dtype=np.float64), np.asarray(d, dtype=np.float64)
+        if m < 0 or bary.shape != (m, 3) or w.shape != (m,) or d.shape != (m, 3) \
+                or N.shape != (mesh.n_vertices, 3):
+            raise InputError(f"SpringMeasurement: expected face (m,), bary (m, 3), stiffness (m,), d (m, 3) and "
+                             f"N ({mesh.n_vertices}, 3), got {face.shape}, {bary.shape}, {w.shape}, {d.shape}, {N.shape}")
+        if m and (face.min() < 0 or face.max() >= mesh.n_faces):
+            raise InputError(f"face: expected triangle indices in [0, {mesh.n_faces})")
+        self._mesh, self._face, self._bary, self._N, self._w, self._d = mesh, face, bary, N, w, d
+
+    def __repr__(self) -> str:
+        return f"SpringMeasurement({self._face.shape[0]} points, {self._mesh.n_vertices} vertices)"
+
+    @property
+    def Rinv(self) -> np.ndarray:
+        """(3m,) float64: each point's stiffness on its three rows (a copy: derived, read-only)."""
+        return np.repeat(self._w, 3)
+
+    @property
+    def r(self) -> np.ndarray:
+        """(3m,) float64: the residuals ``d_i - v(x_i)``, x y z per point (read-only view)."""
+        r = self._d.reshape(-1)
+        r.flags.writeable = False
+        return r
 
     @cached_property
     def H(self) -> sp.csr_matrix:
+        """(3m, n) csr_matrix: the rows (formed on first use, then kept)."""
         m, cols = self._face.shape[0], self._mesh.F[self._face]  # (m, 3)
         vals = self._bary[:, :, None] * self._N[cols]  # (m, 3 vertices, 3 coords)
         rows = (np.arange(m)[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(3, axis=1)
@@ -193,6 +216,7 @@ class SpringMeasurement(Measurement):
         return SpringMeasurement(self._mesh, self._face, self._bary, self._N, w, self._d)
 
     def normal_equations(self) -> tuple[sp.csr_matrix, np.ndarray]:
+        """``(H^T R^-1 H : (n, n) csr_matrix, H^T R^-1 r : (n,) float64)``, per triangle."""
         mesh, b = self._mesh, self._bary
         t = mesh.n_faces
         wb = self._w[:, None] * b  # (m, 3)

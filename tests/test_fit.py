@@ -254,7 +254,7 @@ def test_converged_fit_returns_the_posterior_system_at_its_own_surface():
 
 def test_default_resolution_and_smoothing_of_the_fit():
     from surfkf.prior import SMOOTHING_POINTS_PER_VERTEX, default_smoothing
-    from surfkf.templates import FIT_POINTS_PER_VERTEX, POINTS_PER_VERTEX
+    from surfkf.templates import FIT_POINTS_PER_VERTEX
 
     T = TriMesh(*icosphere(3, 0.1))  # 642 vertices
     n, e = T.n_vertices, T.mean_edge_length
@@ -264,7 +264,6 @@ def test_default_resolution_and_smoothing_of_the_fit():
     assert default_smoothing(T, n) == pytest.approx(e)  # never above the mesh's own edge
     with pytest.raises(InputError, match="n_points"):
         default_smoothing(T, 0)
-    assert FIT_POINTS_PER_VERTEX == 3 * POINTS_PER_VERTEX
     P = _sphere_points(2 * int(FIT_POINTS_PER_VERTEX) * 642)  # a 1284-vertex target between levels 3 and 4
     built = fit_surface(P, 5e-4, "sphere", max_iterations=2)
     Tb = built.template
@@ -314,10 +313,49 @@ def test_ray_springs_are_weighted_by_their_noise_along_the_normal(incidence, mon
     p = weighted.settings["incidence_exponent"]
     monkeypatch.setattr(inc, "normal_noise_factor", lambda cos, p: np.ones_like(np.asarray(cos, dtype=float)))
     uniform = fit_surface(P, 1e-3, T, toward=U)
-    if incidence:  # measured: p 1.14, radial RMS 41.7 against 43.2 um
-        assert 0.8 < p < 1.35
+    if incidence:  # measured: p 1.02, radial RMS 43.0 against 43.2 um
+        assert 0.8 < p < 1.25
         assert radial_rms(weighted) < 1.05 * radial_rms(uniform)
-    else:  # measured: p 0.08, radial RMS 32.0 against 40.5 um
-        assert p < 0.3
+    else:  # measured: p 0.00, radial RMS 31.6 against 40.5 um
+        assert p < 0.2
         assert radial_rms(weighted) < 0.85 * radial_rms(uniform)
     assert weighted.converged and uniform.converged
+
+
+def test_ray_steps_that_end_on_the_bound_of_the_steps_to_come():
+    # A linearly contracting iteration has at most step q / (1 - q) left after a step: below the
+    # tolerance, that step is the last (taken), and the posterior system is assembled at the new
+    # surface with every point attached where it was on the surface before (measured: 411 then
+    # 25.9 um at a tolerance of 7.5 um, bound 1.7 um).
+    from surfkf.fit import STEP_TOL, ray_reach
+    from surfkf.prior import offset_prior, prior_stiffness
+
+    P, U = ray_scans(sigma=4e-3)
+    T = TriMesh(*icosphere(3, 0.05))
+    seen = []
+    res = fit_surface(P, 4e-3, T, toward=U, outliers="off", callback=lambda i, mesh, st: seen.append(mesh))
+    rays = [it for it in res.iterations if it["phase"] == "ray"]
+    last = rays[-1]
+    tol = STEP_TOL * T.mean_edge_length
+    assert last["step_taken"] is True and last["step_rms"] > tol  # the old rule would go on
+    q = last["step_rms"] / rays[-2]["step_rms"]
+    assert last["remaining_bound"] == pytest.approx(last["step_rms"] * q / (1 - q)) and last["remaining_bound"] < tol
+    assert res.converged and res.settings["ray_steps"] == len(rays)
+    # the attachments: the crossings on the surface before the last step, moved with their triangles
+    before = seen[-2]
+    crossing, _ = before.ray_points(P, U, ray_reach(T.mean_edge_length, np.full(P.shape[0], 4e-3)))
+    np.testing.assert_array_equal(res.attachment.face, crossing.face)
+    np.testing.assert_allclose(res.attachment.bary, crossing.bary)
+    np.testing.assert_allclose(res.attachment.points, res.mesh.attachment_at(crossing.face, crossing.bary).points)
+    # and the system is the posterior at the returned surface with those attachments
+    N = res.mesh.vertex_normals
+    Ap = offset_prior(prior_stiffness(T, "thin-plate"), res.mesh.V, N, res.settings["prior_weight"])[0]
+    from surfkf.measurements import spring_terms
+
+    Ad = spring_terms(res.mesh, P, res.data_sigma, res.attachment, N).normal_equations()[0]
+    A = (Ap + Ad).tocsr()
+    assert abs(res.system - A).max() <= 1e-9 * abs(A).max()
+    with pytest.raises(InputError, match="triangle indices"):
+        res.mesh.attachment_at(crossing.face + res.mesh.n_faces, crossing.bary)
+    with pytest.raises(InputError, match="shapes"):
+        res.mesh.attachment_at(crossing.face, crossing.bary[:, :2])

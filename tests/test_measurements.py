@@ -110,8 +110,14 @@ def test_incidence_exponent_recovers_the_sensor_law():
     w = (~bad).astype(float)
     assert incidence_exponent(e, sigma, cos, w) == pytest.approx(0.0, abs=0.04)
     assert incidence_exponent(e, sigma, cos) > 0.5  # unweighted, they would decide it
-    # nothing to learn from one angle: the lower bound
-    assert incidence_exponent(e, sigma, np.full(m, 0.7)) == 0.0
+    # nothing to learn from one angle, or from too few residuals: nan (the fit then keeps
+    # uniform weights)
+    assert np.isnan(incidence_exponent(e, sigma, np.full(m, 0.7)))
+    assert np.isnan(incidence_exponent(e[:10], sigma[:10], cos[:10]))
+    with pytest.raises(InputError, match="sigma"):
+        incidence_exponent(e, sigma[:-1], cos)
+    with pytest.raises(InputError, match="weights"):
+        incidence_exponent(e, sigma, cos, -w)
     with pytest.raises(InputError, match="bounds"):
         incidence_exponent(e, sigma, cos, bounds=(1.0, 1.0))
     with pytest.raises(InputError, match="shapes"):
@@ -129,3 +135,39 @@ def test_incidence_cosines_and_noise_factor():
         incidence_cosines(n, u, clip=0.0)
     with pytest.raises(InputError, match="normals, rays"):
         incidence_cosines(n, u[:2])
+
+
+def test_incidence_exponent_accounts_for_the_search_reach():
+    # A ray crossing is searched within a reach: the grazing returns' largest errors are never
+    # seen, and dropping them without saying so makes p come out low.
+    rng = np.random.default_rng(4)
+    m = 60000
+    cos = rng.uniform(COS_CLIP, 1.0, m)
+    sigma = 1e-3
+    e = sigma * cos**-1.0 * rng.standard_normal(m)  # p = 1
+    reach = 2.5 * sigma
+    seen = np.abs(e) <= reach
+    naive = incidence_exponent(e[seen], sigma, cos[seen])
+    fixed = incidence_exponent(e[seen], sigma, cos[seen], reach=reach)
+    assert naive < 0.6  # measured 0.34
+    assert fixed == pytest.approx(1.0, abs=0.06)
+    # with nothing cut off the two agree
+    wide = incidence_exponent(e, sigma, cos, reach=100 * sigma)
+    assert wide == pytest.approx(incidence_exponent(e, sigma, cos), abs=1e-3)
+    with pytest.raises(InputError, match="reach"):
+        incidence_exponent(e, sigma, cos, reach=0.0)
+
+
+def test_spring_measurement_validates_and_keeps_its_rows_consistent():
+    rng = np.random.default_rng(5)
+    mesh = TriMesh(*icosphere(2, 0.1))
+    att, P = _attached(mesh, 50, rng)
+    N = mesh.vertex_normals
+    with pytest.raises(InputError, match="SpringMeasurement"):
+        SpringMeasurement(mesh, att.face, att.bary[:, :2], N, np.ones(50), P - att.points)
+    with pytest.raises(InputError, match="triangle indices"):
+        SpringMeasurement(mesh, att.face + mesh.n_faces, att.bary, N, np.ones(50), P - att.points)
+    meas = SpringMeasurement(mesh, att.face, att.bary, N, np.ones(50), P - att.points)
+    with pytest.raises(ValueError):
+        meas.r[0] = 1.0  # derived from the points: read-only
+    assert "50 points" in repr(meas) and "H" not in meas.__dict__  # repr does not form H
