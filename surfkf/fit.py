@@ -108,7 +108,7 @@ class FitResult:
         Noise level of every point in that data term: the given ``sigma`` times the robust
         sensor's inlier scale (eq. 35; 1 with ``outliers='off'``), along the rays also times
         ``g^-1/2`` with ``g`` the incidence factor of its crossing (:mod:`surfkf.incidence`;
-        ``cos^-2(1-p)`` over its inlier mean, 1 without a crossing): the noise along the normal up
+        ``cos^-2(1-p)`` at its attachment over the inlier mean, 1 without a ray): the noise along the normal up
         to one common factor, which the calibrated variance estimates from the residuals
         (:func:`surfkf.calibration.noise_scale`).  ``system``'s data part was
         built with it, so it is what residuals are measured against
@@ -280,6 +280,7 @@ class _DataModel:
             self.gain = None
             return None
         if self.exponent is None:
+            hit = np.zeros(len(r), bool) if hit is None else hit
             raw = incidence_cosines(att.normals, self.toward, clip=1e-12)
             w = np.ones_like(r) if inlier is None else inlier
             use = hit & (raw > FIT_COS_MIN)

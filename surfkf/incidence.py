@@ -24,7 +24,9 @@ normals are least certain where the rays graze it).  The weights clip cosines at
 attachments (eq. 31) is no longer a small correction.  (Measured, chamfer of the default fit at
 clips 0.3 / 0.2 / 0.1: a thin slab of 146k points 0.066 / 0.062 / 0.058 mm, a torus of 147k
 0.0398 / 0.0390 / 0.0406, blob9 from 3 views 0.064 / 0.059 / 0.054, the torus with noise
-growing at grazing incidence 0.0535 / 0.0534 / 0.0534: 0.2 is better than 0.3 everywhere.)
+growing at grazing incidence 0.0535 / 0.0534 / 0.0534: 0.2 is better than 0.3 everywhere; 0.1
+would trade the torus for the slab and the few views.  Before the weights, at 16 points per
+vertex, the slab was 0.061 mm.)
 """
 
 from __future__ import annotations
@@ -101,17 +103,20 @@ def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUN
     reach : float, optional
         Largest ``|e|`` a residual can have (metres).
     max_points : int
-        At most this many residuals enter (an even subsample: the estimate of two numbers).
+        With ``reach``, at most this many residuals enter the joint fit (an even subsample: the
+        estimate of two numbers); without, all do.
 
     Returns
     -------
     p : float
         ``nan`` when the data cannot tell (fewer than 16 usable residuals, one cosine for all,
-        no residual above zero): then nothing is known about the sensor's law.
+        no residual above zero; with ``reach``, a spread not well inside it, or a search that
+        did not converge): then nothing is known about the sensor's law.
     """
     from scipy.optimize import minimize, minimize_scalar
-    from scipy.special import erf
 
+    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 16:
+        raise InputError(f"max_points: expected an integer >= 16, got {max_points!r}")
     e = np.asarray(residuals, dtype=np.float64).ravel()
     c = np.asarray(cos, dtype=np.float64).ravel()
     if np.ndim(sigma) not in (0, 1) or (np.ndim(sigma) == 1 and np.shape(sigma) != e.shape):
@@ -132,8 +137,6 @@ def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUN
     if reach is not None:
         ok &= np.abs(e) <= reach
     idx = np.flatnonzero(ok)
-    if idx.size > max_points:
-        idx = idx[np.linspace(0, idx.size - 1, int(max_points)).astype(np.int64)]
     e, c, s, w = e[idx], c[idx], s[idx], w[idx]
     logc = np.log(c) if c.size else c
     W = float(w.sum())
@@ -149,22 +152,40 @@ def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUN
     if reach is None:
         return p0
     loga0 = 0.5 * np.log(float(z2 @ np.exp(2.0 * p0 * logc)) / W)
+    if e.size > max_points:  # the estimate of two numbers: an even subsample is enough
+        keep = np.linspace(0, e.size - 1, int(max_points)).astype(np.int64)
+        e, s, w, logc = e[keep], s[keep], w[keep], logc[keep]
+    data = (e, np.log(s), logc, w, float(reach))
+    with np.errstate(under="ignore"):
+        res = minimize(_truncated_nll, np.array([loga0, p0]), args=data, jac=True, method="L-BFGS-B",
+                       bounds=[(loga0 - 10.0, loga0 + 10.0), (lo, hi)], options=dict(maxiter=100))
+    loga, p = (float(v) for v in res.x)
+    # Where the spread is not well inside the reach the truncated likelihood is flat in p (a
+    # uniform smear over the reach fits any law): nothing can be told then.
+    tau = np.exp(loga + data[1] - p * logc)
+    if not res.success or float(np.median(reach / tau)) < 1.0:
+        return float("nan")
+    return p
 
-    def nll(theta):
-        loga, p = theta
-        logt = loga + np.log(s) - p * logc  # log tau
-        t = np.exp(logt)
-        z = e / t
-        u = np.maximum(reach / t, 1e-12)
-        ef = np.maximum(erf(u / np.sqrt(2.0)), 1e-300)
-        f = float(w @ (logt + 0.5 * z * z + np.log(ef)))
-        # d/dlog tau of each term: 1 - z^2 - u T'(u), T = log erf(u / sqrt 2)
-        g = w * (1.0 - z * z - u * np.sqrt(2.0 / np.pi) * np.exp(-0.5 * u * u) / ef)
-        return f, np.array([g.sum(), -float(g @ logc)])
 
-    res = minimize(nll, np.array([loga0, p0]), jac=True, method="L-BFGS-B",
-                   bounds=[(None, None), (lo, hi)], options=dict(maxiter=100))
-    return float(res.x[1])
+def _truncated_nll(theta, e, log_sigma, logc, w, reach):
+    """``(NLL, gradient)`` of ``(log a, p)`` for residuals seen only within ``reach``.
+
+    ``sum_i w_i [log tau_i + z_i^2 / 2 + log erf(u_i / sqrt 2)]`` with ``tau_i = a sigma_i
+    cos_i^-p``, ``z_i = e_i / tau_i``, ``u_i = reach / tau_i``; each term's derivative in
+    ``log tau`` is ``1 - z^2 - u T'(u)``, ``T(u) = log erf(u / sqrt 2)``.
+    """
+    from scipy.special import erf
+
+    loga, p = theta
+    logt = loga + log_sigma - p * logc
+    t = np.exp(logt)
+    z = e / t
+    u = reach / t
+    ef = erf(u / np.sqrt(2.0))  # >= 8e-13 for the u >= 1e-12 that finite tau allows
+    f = float(w @ (logt + 0.5 * z * z + np.log(ef)))
+    g = w * (1.0 - z * z - u * np.sqrt(2.0 / np.pi) * np.exp(-0.5 * u * u) / ef)
+    return f, np.array([float(g.sum()), -float(g @ logc)])
 
 
 def normal_noise_factor(cos, p: float) -> np.ndarray:

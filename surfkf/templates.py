@@ -38,8 +38,9 @@ FIT_POINTS_PER_VERTEX = 24.0
 #: (:func:`surfkf.implicit.implicit_template`).
 #: Measured against all the points (16 per vertex): the same fitted surfaces within 0.003 mm on
 #: the benchmark objects, 0.15-0.2 s less on the synthetic scans (docs/benchmarks.md); at the
-#: fit's 24 points per vertex (a third of the points) against 12 (half): chamfer 0.0396 / 0.0395
-#: mm on the 147k-point torus, 0.0394 / 0.0394 on the 151k-point peanut, 0.12 s less.
+#: fit's 24 points per vertex (a third of the points) against 12 (half), with the incidence
+#: weights clipped at 0.3: chamfer 0.0396 / 0.0395 mm on the 147k-point torus, 0.0394 / 0.0394 on
+#: the 151k-point peanut, 0.12 s less.
 TEMPLATE_POINTS_PER_VERTEX = 8.0
 #: ... but never fewer than this many: a coarse template's grid is set by its fewest cells
 #: (:data:`surfkf.implicit.MIN_CELLS`), not by the count, and still needs its samples per cell.

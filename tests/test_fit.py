@@ -359,3 +359,21 @@ def test_ray_steps_that_end_on_the_bound_of_the_steps_to_come():
         res.mesh.attachment_at(crossing.face + res.mesh.n_faces, crossing.bary)
     with pytest.raises(InputError, match="shapes"):
         res.mesh.attachment_at(crossing.face, crossing.bary[:, :2])
+
+
+def test_rows_without_a_ray_keep_the_mean_incidence_weight():
+    P, U = ray_scans(sigma=1e-3, per_view=3000)
+    T = TriMesh(*icosphere(3, 0.05))
+    U = U.copy()
+    U[::2] = 0.0  # every other point without a known sensor
+    res = fit_surface(P, 1e-3, T, toward=U)
+    assert res.settings["incidence_exponent"] is not None
+    ds = res.data_sigma
+    np.testing.assert_allclose(ds[::2], ds[0])  # factor 1: all alike
+    assert np.ptp(ds[1::2]) > 0.1 * ds[0]  # with a ray: by incidence
+    # the weights average to 1 over the rows with a ray (inlier-weighted; here nearly all inliers)
+    assert np.mean((ds[0] / ds[1::2]) ** 2) == pytest.approx(1.0, rel=0.05)
+    # no ray at all: nothing to learn, uniform weights
+    none = fit_surface(P, 1e-3, T, toward=np.zeros_like(U))
+    assert none.settings["incidence_exponent"] is None
+    np.testing.assert_allclose(none.data_sigma, none.data_sigma[0])

@@ -149,13 +149,32 @@ def test_incidence_exponent_accounts_for_the_search_reach():
     seen = np.abs(e) <= reach
     naive = incidence_exponent(e[seen], sigma, cos[seen])
     fixed = incidence_exponent(e[seen], sigma, cos[seen], reach=reach)
-    assert naive < 0.6  # measured 0.34
-    assert fixed == pytest.approx(1.0, abs=0.06)
-    # with nothing cut off the two agree
-    wide = incidence_exponent(e, sigma, cos, reach=100 * sigma)
-    assert wide == pytest.approx(incidence_exponent(e, sigma, cos), abs=1e-3)
+    assert naive < 0.6  # measured 0.29
+    assert fixed == pytest.approx(1.0, abs=0.06)  # measured 1.001
+    # a smear over the whole reach fits any law: nothing can be told
+    assert np.isnan(incidence_exponent(rng.uniform(-reach, reach, m), sigma, cos, reach=reach))
     with pytest.raises(InputError, match="reach"):
         incidence_exponent(e, sigma, cos, reach=0.0)
+    with pytest.raises(InputError, match="max_points"):
+        incidence_exponent(e, sigma, cos, reach=reach, max_points=3)
+
+
+def test_truncated_likelihood_gradient_matches_finite_differences():
+    from scipy.optimize import check_grad
+
+    from surfkf.incidence import _truncated_nll
+
+    rng = np.random.default_rng(6)
+    m = 500
+    logc = np.log(rng.uniform(0.2, 1.0, m))
+    log_sigma = np.log(rng.uniform(1e-3, 2e-3, m))
+    e = rng.uniform(-3e-3, 3e-3, m)
+    w = rng.uniform(0.0, 1.0, m)
+    for theta in ([0.0, 0.0], [0.5, 1.2], [-1.0, 2.0], [2.0, 0.3]):  # from u >> 1 to u ~ 0.1
+        args = (e, log_sigma, logc, w, 3e-3)
+        f = lambda t: _truncated_nll(t, *args)[0]  # noqa: E731
+        g = lambda t: _truncated_nll(t, *args)[1]  # noqa: E731
+        assert check_grad(f, g, np.array(theta), epsilon=1e-6) < 1e-4 * (1.0 + np.abs(g(np.array(theta))).max())
 
 
 def test_spring_measurement_validates_and_keeps_its_rows_consistent():
