@@ -108,8 +108,8 @@ class FitResult:
         Noise level of every point in that data term: the given ``sigma`` times the robust
         sensor's inlier scale (eq. 35; 1 with ``outliers='off'``), along the rays also times
         ``g^-1/2`` with ``g`` the incidence factor of its crossing (:mod:`surfkf.incidence`;
-        ``cos^-2(1-p)`` at its attachment over the inlier mean, 1 without a ray): the noise along the normal up
-        to one common factor, which the calibrated variance estimates from the residuals
+        ``cos^-2(1-p)`` at its attachment over the inlier mean, 1 without a ray): the noise along
+        the normal up to one common factor, which the calibrated variance estimates from the residuals
         (:func:`surfkf.calibration.noise_scale`).  ``system``'s data part was
         built with it, so it is what residuals are measured against
         (:func:`surfkf.calibration.calibrated_fit_variance`).
@@ -266,8 +266,9 @@ class _DataModel:
         attached: a crossing, or for a ray without one the closest point, whose residual is the
         normal component of the same along-ray error (near the silhouettes of few views these
         hold the edges of the seen region; measured on blob9 from 3 views: 0.064 mm, 0.072 with
-        them at factor 1, cosines clipped at 0.3).  ``p`` is estimated once, with the sensor model, from the along-ray
-        residuals ``r`` of the crossings within ``FIT_COS_MIN`` of head-on (weighted by the inlier
+        them at factor 1, cosines clipped at 0.3).  ``p`` is estimated once, with the sensor
+        model, from the along-ray residuals ``r`` of the crossings within ``FIT_COS_MIN`` of
+        head-on (weighted by the inlier
         probabilities, the search reach accounted for), and the factors are frozen with it.
         They are divided by their inlier mean: the information, and so the meaning of the prior
         weight that follows it, stays the sensor model's (the MAP depends only on the weights'
@@ -729,7 +730,8 @@ def fit_surface(
             # Contracting by q per step, the steps after this one add up to at most
             # step q / (1 - q) (a linearly convergent fixed-point iteration): below the
             # tolerance, this step is the last one.
-            last = not settled and info.converged and q <= RAY_CONTRACTION and step_rms * q / (1.0 - q) < STEP_TOL * edge
+            last = (not settled and info.converged and q <= RAY_CONTRACTION
+                    and step_rms * q / (1.0 - q) < STEP_TOL * edge)
             if settled or diverging:
                 stats["step_taken"] = False
             else:

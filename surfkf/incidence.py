@@ -35,7 +35,8 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["COS_CLIP", "FIT_COS_MIN", "EXPONENT_BOUNDS", "incidence_cosines", "incidence_exponent", "normal_noise_factor"]
+__all__ = ["COS_CLIP", "FIT_COS_MIN", "EXPONENT_BOUNDS", "incidence_cosines", "incidence_exponent",
+           "normal_noise_factor"]
 
 #: Smallest ``|cos(theta)|`` used in the noise model (78.5 degrees from the normal).
 COS_CLIP = 0.2

@@ -179,7 +179,8 @@ class SpringMeasurement(Measurement):
         if m < 0 or bary.shape != (m, 3) or w.shape != (m,) or d.shape != (m, 3) \
                 or N.shape != (mesh.n_vertices, 3):
             raise InputError(f"SpringMeasurement: expected face (m,), bary (m, 3), stiffness (m,), d (m, 3) and "
-                             f"N ({mesh.n_vertices}, 3), got {face.shape}, {bary.shape}, {w.shape}, {d.shape}, {N.shape}")
+                             f"N ({mesh.n_vertices}, 3), got {face.shape}, {bary.shape}, {w.shape}, {d.shape}, "
+                             f"{N.shape}")
         if m and (face.min() < 0 or face.max() >= mesh.n_faces):
             raise InputError(f"face: expected triangle indices in [0, {mesh.n_faces})")
         self._mesh, self._face, self._bary, self._N, self._w, self._d = mesh, face, bary, N, w, d

@@ -222,7 +222,8 @@ class TriMesh:
         if face.ndim != 1 or bary.shape != (face.shape[0], 3):
             raise InputError(f"face, bary: expected shapes (m,) and (m, 3), got {face.shape} and {bary.shape}")
         if face.size and (face.min() < 0 or face.max() >= self.n_faces):
-            raise InputError(f"face: expected triangle indices in [0, {self.n_faces}), got [{face.min()}, {face.max()}]")
+            raise InputError(f"face: expected triangle indices in [0, {self.n_faces}), "
+                             f"got [{face.min()}, {face.max()}]")
         return self._attachment(face, bary)
 
     def _attachment(self, face, bary) -> Attachment:
