@@ -524,7 +524,7 @@ def fit_surface(
     ``p`` (how the along-ray noise grows at grazing incidence) estimated with the sensor model
     from the ray residuals and frozen with it (``settings['incidence_exponent']``): a constant
     along-ray noise makes grazing returns the most precise (measured on 147k points of a torus:
-    chamfer 0.0495 -> 0.0390 mm with ``p`` 0.07 for the true 0; 0.95 for the true 1).
+    chamfer 0.0495 -> 0.0390 mm with ``p`` 0.05 for the true 0; 0.95 for the true 1).
     They go on while every step is at most :data:`RAY_CONTRACTION` of the one before, until
     one is below ``STEP_TOL`` edges (settled: not taken, ``converged``) or the steps still to
     come, at most ``step q / (1 - q)`` at the measured contraction ``q``, would be (taken; the

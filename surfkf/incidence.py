@@ -104,8 +104,8 @@ def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUN
     reach : float, optional
         Largest ``|e|`` a residual can have (metres).
     max_points : int
-        With ``reach``, at most this many residuals enter the joint fit (an even subsample: the
-        estimate of two numbers); without, all do.
+        With ``reach``, at most this many residuals enter the joint fit (chosen by a hash of
+        their values, so the estimate does not depend on their order); without, all do.
 
     Returns
     -------
@@ -153,8 +153,8 @@ def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUN
     if reach is None:
         return p0
     loga0 = 0.5 * np.log(float(z2 @ np.exp(2.0 * p0 * logc)) / W)
-    if e.size > max_points:  # the estimate of two numbers: an even subsample is enough
-        keep = np.linspace(0, e.size - 1, int(max_points)).astype(np.int64)
+    if e.size > max_points:  # the estimate of two numbers: a subsample is enough
+        keep = _value_order(e, logc)[: int(max_points)]
         e, s, w, logc = e[keep], s[keep], w[keep], logc[keep]
     data = (e, np.log(s), logc, w, float(reach))
     with np.errstate(under="ignore"):
@@ -167,6 +167,20 @@ def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUN
     if not res.success or float(np.median(reach / tau)) < 1.0:
         return float("nan")
     return p
+
+
+def _value_order(*columns) -> np.ndarray:
+    """Indices sorted by a hash of each row's values (rounded to float32): a subsample taken from
+    the front depends on the values only, not on their order or input precision."""
+    h = np.zeros(columns[0].shape[0], np.uint64)
+    with np.errstate(over="ignore"):
+        for col in columns:  # splitmix64-style mixing, as surfkf.fit.hash_subsample
+            h = (h ^ np.ascontiguousarray(col, dtype=np.float32).view(np.uint32).astype(np.uint64)) \
+                * np.uint64(0x9E3779B97F4A7C15)
+            h ^= h >> np.uint64(31)
+            h *= np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(29)
+    return np.argsort(h, kind="stable")
 
 
 def _truncated_nll(theta, e, log_sigma, logc, w, reach):

@@ -77,6 +77,15 @@ def test_fit_independent_of_point_order_and_precision():
     assert np.abs(a.V - b.V).max() < 1e-6
     # float32 input rounds the data by ~1e-8 m; the answer must agree to well below sigma.
     assert np.abs(a.V - c.V).max() < 1e-5
+    # ... and along the sensor rays, with the incidence weights (their exponent estimated from a
+    # subsample chosen by value)
+    P, U = ray_scans(sigma=1e-3, per_view=6000)
+    T = TriMesh(*icosphere(3, 0.05))
+    perm = np.random.default_rng(1).permutation(P.shape[0])
+    a = fit_surface(P, 1e-3, T, toward=U)
+    b = fit_surface(P[perm], 1e-3, T, toward=U[perm])
+    assert a.settings["incidence_exponent"] == pytest.approx(b.settings["incidence_exponent"], abs=1e-9)
+    assert np.abs(a.V - b.V).max() < 1e-6
 
 
 def test_fit_plane_template_noisy_plane():

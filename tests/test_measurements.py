@@ -190,3 +190,16 @@ def test_spring_measurement_validates_and_keeps_its_rows_consistent():
     with pytest.raises(ValueError):
         meas.r[0] = 1.0  # derived from the points: read-only
     assert "50 points" in repr(meas) and "H" not in meas.__dict__  # repr does not form H
+
+
+def test_incidence_exponent_does_not_depend_on_the_order_of_the_residuals():
+    rng = np.random.default_rng(7)
+    m = 30000  # more than max_points: a subsample is taken
+    cos = rng.uniform(COS_CLIP, 1.0, m)
+    e = 1e-3 * cos**-0.5 * rng.standard_normal(m)
+    seen = np.abs(e) <= 3e-3
+    e, cos = e[seen], cos[seen]
+    perm = rng.permutation(e.size)
+    a = incidence_exponent(e, 1e-3, cos, reach=3e-3, max_points=5000)
+    b = incidence_exponent(e[perm], 1e-3, cos[perm], reach=3e-3, max_points=5000)
+    assert a == pytest.approx(b, abs=1e-9) and a == pytest.approx(0.5, abs=0.08)
