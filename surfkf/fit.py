@@ -182,15 +182,22 @@ def hash_subsample(P: np.ndarray, fraction: float) -> np.ndarray:
     """
     if fraction >= 1.0:
         return np.ones(P.shape[0], bool)
-    b = np.ascontiguousarray(P, dtype=np.float32).view(np.uint32).astype(np.uint64)
-    h = np.zeros(P.shape[0], np.uint64)
+    return (value_hash(P) >> np.uint64(11)).astype(np.float64) < fraction * float(2**53)
+
+
+def value_hash(X) -> np.ndarray:
+    """``(m,) uint64`` hash of each row of ``X : (m, k)`` from its values rounded to float32
+    (splitmix64-style mixing of each column's bits): the same for the same values whatever the
+    rows' order or input precision, with no random state."""
+    b = np.ascontiguousarray(X, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    h = np.zeros(b.shape[0], np.uint64)
     with np.errstate(over="ignore"):
-        for c in range(b.shape[1]):  # splitmix64-style mixing of each coordinate's bits
+        for c in range(b.shape[1]):
             h = (h ^ b[:, c]) * np.uint64(0x9E3779B97F4A7C15)
             h ^= h >> np.uint64(31)
             h *= np.uint64(0xBF58476D1CE4E5B9)
             h ^= h >> np.uint64(29)
-    return (h >> np.uint64(11)).astype(np.float64) < fraction * float(2**53)
+    return h
 
 
 class _DataModel:
@@ -244,21 +251,20 @@ class _DataModel:
         self.reach = None
         self.last = None  # (mesh, Attachment) of the last evaluation with every point
         self.exponent = None  # along-ray noise exponent p of the ray phase (surfkf.incidence)
-        self.hold = False  # attach where the last evaluation did (see ray_iterations)
         self.gain = None  # its per-point stiffness factors at the last evaluation
 
-    def attach(self, mesh, P):
+    def attach(self, mesh, P, hold: bool = False):
         """Closest points, or (after :meth:`use_rays`) the crossings of the points' sensor rays
-        (then also which rows have one, else None); with :attr:`hold`, the last evaluation's
+        (then also which rows have one, else None); with ``hold``, the last evaluation's
         attachments (triangles and barycentric coordinates) on ``mesh``."""
-        if self.hold:
+        if hold:
             att = self.last[1]
             return mesh.attachment_at(att.face, att.bary), None
         if self.toward is None or not self.use_all:
             return mesh.closest_points(P), None
         return mesh.ray_points(P, self.toward, self.reach)
 
-    def _incidence(self, att, hit, r, inlier):
+    def _incidence(self, att, hit, P, inlier):
         """Per-point stiffness factors ``(sigma / sigma_n)^2`` of the ray phase (None otherwise).
 
         ``sigma_n = sigma cos^(1-p)`` is a return's noise along the normal
@@ -267,7 +273,7 @@ class _DataModel:
         normal component of the same along-ray error (near the silhouettes of few views these
         hold the edges of the seen region; measured on blob9 from 3 views: 0.064 mm, 0.072 with
         them at factor 1, cosines clipped at 0.3).  ``p`` is estimated once, with the sensor
-        model, from the along-ray residuals ``r`` of the crossings within ``FIT_COS_MIN`` of
+        model, from the along-ray residuals ``|P - att|`` of the crossings within ``FIT_COS_MIN`` of
         head-on (weighted by the inlier
         probabilities, the search reach accounted for), and the factors are frozen with it.
         They are divided by their inlier mean: the information, and so the meaning of the prior
@@ -281,6 +287,7 @@ class _DataModel:
             self.gain = None
             return None
         if self.exponent is None:
+            r = np.linalg.norm(P - att.points, axis=1)
             hit = np.zeros(len(r), bool) if hit is None else hit
             raw = incidence_cosines(att.normals, self.toward, clip=1e-12)
             w = np.ones_like(r) if inlier is None else inlier
@@ -327,8 +334,9 @@ class _DataModel:
         if self.lo is not None and step_rms < 0.5 * self.lo * float(np.median(self.s)):
             self.lo = max(1.0, min(0.5 * self.lo, 2.0 * self.spread))
 
-    def terms(self, mesh, N):
-        """``(Measurement, true data energy, inlier probabilities or None)`` at ``mesh``."""
+    def terms(self, mesh, N, hold: bool = False):
+        """``(Measurement, true data energy, inlier probabilities or None)`` at ``mesh`` (``hold``:
+        attached as at the last evaluation, :meth:`attach`)."""
         if self.use_all:
             P, s, wt = self.P, self.s, 1.0
         else:
@@ -338,16 +346,16 @@ class _DataModel:
             if slippery:
                 self.last = None
                 return self._slippery(mesh, N, P, s, None)
-            att, hit = self.attach(mesh, P)
+            att, hit = self.attach(mesh, P, hold)
             self.last = (mesh, att) if self.use_all else None
             make = spring_terms if self.kind == "spring" else point_to_plane_terms
             meas = make(mesh, P, s, att, N)
-            gain = self._incidence(att, hit, np.linalg.norm(P - att.points, axis=1), None)
+            gain = self._incidence(att, hit, P, None)
             E = wt * meas.energy()
             return _scaled(meas, wt if gain is None else wt * gain), E, None
         from .robust import ContaminatedGaussian, estimate_parameters, robust_terms
 
-        att, hit = self.attach(mesh, P)
+        att, hit = self.attach(mesh, P, hold)
         self.last = (mesh, att) if self.use_all else None
         d = P - att.points
         r = np.linalg.norm(d, axis=1) if self.kind == "spring" else np.abs(np.einsum("mj,mj->m", att.normals, d))
@@ -365,7 +373,7 @@ class _DataModel:
             self.last = None
             return self._slippery(mesh, N, P, None, self.model)
         meas, st = robust_terms(mesh, P, self.model, att, N, kind=self.kind)
-        gain = self._incidence(att, hit, np.linalg.norm(d, axis=1), st.responsibilities)
+        gain = self._incidence(att, hit, P, st.responsibilities)
         return _scaled(meas, wt if gain is None else wt * gain), wt * st.energy, st.responsibilities
 
     def _slippery(self, mesh, N, P, s, model):
@@ -745,20 +753,17 @@ def fit_surface(
                 # The posterior system at the new surface, its points attached where they were
                 # (moved with their triangles): the full re-attachment would move them by about
                 # q times the step, the same order as the bound.
-                data.hold = True
-                try:
-                    Ap, Ad = posterior_terms(mesh)
-                finally:
-                    data.hold = False
+                Ap, Ad = posterior_terms(mesh, hold=True)
                 return mesh, Ap, Ad, steps, True, len(steps)
             if settled or diverging:
                 return mesh, Ap, Ad, steps, settled, len(steps) - 1
         return mesh, Ap, Ad, steps, False, len(steps)
 
-    def posterior_terms(mesh):
-        """``(Ap, Ad)`` at ``mesh`` with the current attachments and sensor model."""
+    def posterior_terms(mesh, hold: bool = False):
+        """``(Ap, Ad)`` at ``mesh`` with the current sensor model (``hold``: the last
+        evaluation's attachments carried to ``mesh``, not new ones)."""
         N = mesh.vertex_normals
-        meas, _, _ = data.terms(mesh, N)
+        meas, _, _ = data.terms(mesh, N, hold)
         return offset_prior(K, mesh.V, N, lam)[0], meas.normal_equations()[0]
 
     # With the sensors known, the rays replace the closest points as soon as the objective is

@@ -170,17 +170,11 @@ def incidence_exponent(residuals, sigma, cos, weights=None, bounds=EXPONENT_BOUN
 
 
 def _value_order(*columns) -> np.ndarray:
-    """Indices sorted by a hash of each row's values (rounded to float32): a subsample taken from
+    """Indices sorted by :func:`surfkf.fit.value_hash` of each row's values: a subsample taken from
     the front depends on the values only, not on their order or input precision."""
-    h = np.zeros(columns[0].shape[0], np.uint64)
-    with np.errstate(over="ignore"):
-        for col in columns:  # splitmix64-style mixing, as surfkf.fit.hash_subsample
-            h = (h ^ np.ascontiguousarray(col, dtype=np.float32).view(np.uint32).astype(np.uint64)) \
-                * np.uint64(0x9E3779B97F4A7C15)
-            h ^= h >> np.uint64(31)
-            h *= np.uint64(0xBF58476D1CE4E5B9)
-            h ^= h >> np.uint64(29)
-    return np.argsort(h, kind="stable")
+    from .fit import value_hash
+
+    return np.argsort(value_hash(np.column_stack(columns)), kind="stable")
 
 
 def _truncated_nll(theta, e, log_sigma, logc, w, reach):
