@@ -39,7 +39,7 @@ from .dynamics import LagrangianDynamics, relaxation_damping
 from .errors import InputError
 from .kalman import InformationKalmanFilter, memory_model
 from .measurements import point_to_plane_terms, spring_terms
-from .projective import SAMPLES_PER_FACE
+from .projective import MIN_COS, SAMPLES_PER_FACE
 from .prior import prior_order, prior_stiffness, smoothness_weight
 from .surface import TriMesh
 from .validate import as_directions, as_points, as_positive, as_rng, as_sigma
@@ -64,8 +64,14 @@ BILINEAR_NOISE = 4.0 / 9.0
 #: The iterated EKF re-linearizes a frame while its last update moved the surface by more than
 #: this fraction of the mean edge length (RMS over vertices).
 RELINEARIZE_FRACTION = 0.02
-#: The robust model's EM runs on at most this many residuals of a frame (evenly spaced).
-ROBUST_SAMPLE = 8192
+#: The robust model's EM runs on at most this many residuals of a frame (evenly spaced): the
+#: inlier scale to ~1 % (standard error ``1 / sqrt(2 m)``) at half the cost of 8192.
+ROBUST_SAMPLE = 4096
+#: The update solve is direct (a sparse factorization every frame) up to this many vertices and
+#: multigrid above, whose hierarchy is kept from frame to frame: a 2,462-vertex depth frame took
+#: 56 ms direct and 15 ms by multigrid at the same chamfer (``scripts/bench_fuse_speed.py
+#: --quick``), far below ``surfkf.solve.DIRECT_THRESHOLD``, the crossover of one-off solves.
+FUSE_DIRECT_THRESHOLD = 1000
 #: Default association gate of depth frames: the larger of this many sigmas and ...
 GATE_SIGMAS = 20.0
 #: ... this many mean edge lengths.
@@ -149,8 +155,12 @@ class FuseSettings:
         Per-frame cap on the points used, relative to the vertex count; a larger frame is
         subsampled at random (fixed seed) and its weights scaled so its information is kept.
     rtol : float
-        Relative tolerance of the per-frame multigrid solve (loose: the filter carries the state;
-        1e-3 and 1e-5 give the same chamfer to 0.1 um on the depth benchmark, 14 % faster).
+        Relative tolerance of the per-frame multigrid solve.  Loose, because the filter carries
+        the state: the next frame's innovation is taken from the state a frame left, so what
+        one solve leaves undone is not lost.  3e-2 takes 3 CG iterations per 10k-vertex depth
+        frame instead of 5-8 at 1e-3, with the same chamfer to 0.1 um
+        (``scripts/bench_fuse_speed.py``) and the same tracking error
+        (``scripts/bench_deforming.py``); the tests check it against solves to 1e-8.
     seed : int
         Seed of the subsampling.
     """
@@ -164,7 +174,7 @@ class FuseSettings:
     relax_time: float = 10.0
     iterations: int = 4
     points_per_vertex: float = 6.0
-    rtol: float = 1e-3
+    rtol: float = 3e-2
     seed: int = 0
 
     def validate(self) -> "FuseSettings":
@@ -278,7 +288,8 @@ class Fuser:
         s0 = 1e-9 * info_density * self.template.vertex_areas
         self.kf = InformationKalmanFilter(
             K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
-            order=prior_order(st.prior), rtol=st.rtol, **self._near_null(),
+            order=prior_order(st.prior), rtol=st.rtol, method="sa" if n > FUSE_DIRECT_THRESHOLD else "direct",
+            **self._near_null(),
         )
         # The hierarchy comes from a data-independent matrix (prior plus the typical data
         # information per vertex), so a resumed run rebuilds exactly the same one.
@@ -430,19 +441,22 @@ class Fuser:
         FrameStats
             ``points_in``: returns in the image; ``points_used``: rows of the last linearization.
         """
-        from .projective import as_depth_image, projective_association
+        from .projective import _associate, as_depth_image, depth_noise, face_sample_pattern
+        from .validate import as_pose
 
         t0 = time.perf_counter()
         D = as_depth_image(depth, intrinsics)
+        T = as_pose(pose)
+        sigma = depth_noise(sigma, D)
+        pattern = face_sample_pattern(samples_per_face)
         t = self._check_time(t)
         n_returns = int(np.count_nonzero(D))
         stats = FrameStats(self.frames_done if index is None else int(index), t, n_returns)
         s_ref = float(sigma) if np.ndim(sigma) == 0 else float(np.median(np.asarray(sigma)[D > 0])) if n_returns else 1.0
-        g = float(gate) if gate is not None else max(GATE_SIGMAS * s_ref, GATE_EDGES * self.edge)
+        g = as_positive(gate, "gate") if gate is not None else max(GATE_SIGMAS * s_ref, GATE_EDGES * self.edge)
 
-        def associate(mesh):
-            return projective_association(mesh, D, intrinsics, pose, sigma, gate=g, N=self.N,
-                                          samples_per_face=samples_per_face, bilinear=bilinear)
+        def associate(mesh):  # surfkf.projective.projective_association, inputs validated above
+            return _associate(mesh.V, mesh.F, self.N, D, intrinsics, T, sigma, g, pattern, bool(bilinear), MIN_COS)
 
         if self.kf is None and n_returns:
             a = associate(self.template)

@@ -198,26 +198,36 @@ def lookup_depth(depth, uv, *, bilinear: bool = True, max_jump: float = np.inf):
     nearest : (m, 2) int64
         The nearest pixel ``(u, v)``.
     """
-    h, w = depth.shape
-    ui = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
-    vi = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
-    d = depth[vi, ui]
-    exact = np.zeros(d.shape, dtype=bool)
-    if bilinear and d.size:
-        u0 = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, w - 2)
-        v0 = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, h - 2)
-        fu = np.clip(uv[:, 0] - u0, 0.0, 1.0)
-        fv = np.clip(uv[:, 1] - v0, 0.0, 1.0)
-        flat = depth.ravel()
-        i00 = v0 * w + u0
-        d00, d01, d10, d11 = flat[i00], flat[i00 + 1], flat[i00 + w], flat[i00 + w + 1]
-        lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
-        hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
-        ok = (lo > 0) & (hi - lo <= max_jump)
-        di = (1 - fv) * ((1 - fu) * d00 + fu * d01) + fv * ((1 - fu) * d10 + fu * d11)
-        d = np.where(ok, di, d)
-        exact = ok
+    uv = np.asarray(uv, dtype=np.float64)
+    d, exact, ui, vi = _lookup(np.asarray(depth, dtype=np.float64), uv[:, 0], uv[:, 1], bilinear, max_jump)
     return d, exact, np.column_stack([ui, vi])
+
+
+def _lookup(depth, u, v, bilinear: bool, max_jump: float):
+    """:func:`lookup_depth` on separate coordinate arrays: ``(d, exact, ui, vi)``."""
+    h, w = depth.shape
+    ui = np.rint(u).astype(np.int64)
+    vi = np.rint(v).astype(np.int64)
+    np.clip(ui, 0, w - 1, out=ui)
+    np.clip(vi, 0, h - 1, out=vi)
+    flat = depth.ravel()
+    d = flat[vi * w + ui]
+    if not (bilinear and d.size):
+        return d, np.zeros(d.shape, dtype=bool), ui, vi
+    u0 = np.floor(u).astype(np.int64)
+    v0 = np.floor(v).astype(np.int64)
+    np.clip(u0, 0, w - 2, out=u0)
+    np.clip(v0, 0, h - 2, out=v0)
+    fu = np.clip(u - u0, 0.0, 1.0)
+    fv = np.clip(v - v0, 0.0, 1.0)
+    i00 = v0 * w + u0
+    d00, d01, d10, d11 = flat[i00], flat[i00 + 1], flat[i00 + w], flat[i00 + w + 1]
+    lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
+    hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+    ok = (lo > 0) & (hi - lo <= max_jump)
+    top = d00 + fu * (d01 - d00)
+    di = top + fv * (d10 + fu * (d11 - d10) - top)
+    return np.where(ok, di, d), ok, ui, vi
 
 
 def projective_association(mesh: TriMesh, depth, intrinsics, pose, sigma, *, gate: float, N=None,
@@ -260,73 +270,89 @@ def projective_association(mesh: TriMesh, depth, intrinsics, pose, sigma, *, gat
     front of it (self-occlusion) is rejected by the gate or down-weighted by the robust model.
     """
     D = as_depth_image(depth, intrinsics)
-    K = intrinsics
     T = as_pose(pose)
     gate = as_positive(gate, "gate")
     min_cos = as_positive(min_cos, "min_cos", allow_zero=True)
-    sig_img = None
-    if np.ndim(sigma) == 0:
-        s_scalar = as_positive(sigma, "sigma")
-    else:
-        sig_img = np.asarray(sigma, dtype=np.float64)
-        if sig_img.shape != D.shape or not np.isfinite(sig_img).all():
-            raise InputError(f"sigma: expected a positive number or a finite {D.shape} image, got shape {sig_img.shape}")
+    sigma = depth_noise(sigma, D)
     pattern = face_sample_pattern(samples_per_face)
-    k = pattern.shape[0]
-    V, F = mesh.V, mesh.F
     n = mesh.n_vertices
     Nd = mesh.vertex_normals if N is None else np.asarray(N, dtype=np.float64)
     if Nd.shape != (n, 3):
         raise InputError(f"N: expected shape ({n}, 3), got {Nd.shape}")
-    c = T[:3, 3]
-    # Face normals and areas from one cross product (the mesh's cached ones cost a full geometry
-    # pass each, and a filter builds a new mesh every linearization).
-    tri = V[F]  # (t, 3, 3)
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    nrm = np.column_stack([e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1], e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2],
-                           e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]])
-    dbl = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
-    view = (tri[:, 0] + tri[:, 1] + tri[:, 2]) * (1.0 / 3.0) - c
+    return _associate(mesh.V, mesh.F, Nd, D, intrinsics, T, sigma, gate, pattern, bilinear, min_cos)
+
+
+def depth_noise(sigma, depth):
+    """``sigma`` of :func:`projective_association` validated: a positive float or a finite image."""
+    if np.ndim(sigma) == 0:
+        return as_positive(sigma, "sigma")
+    sig_img = np.asarray(sigma, dtype=np.float64)
+    if sig_img.shape != depth.shape or not np.isfinite(sig_img).all():
+        raise InputError(f"sigma: expected a positive number or a finite {depth.shape} image, got shape {sig_img.shape}")
+    return sig_img
+
+
+def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> DepthAssociation:
+    """:func:`projective_association` on validated inputs (a filter validates a frame once).
+
+    Coordinates are kept as ``(3, m)`` rows: every step is then a few passes over contiguous
+    arrays (2x faster than ``(m, 3)`` column arithmetic at 10k triangles).
+    """
+    k = pattern.shape[0]
+    n = V.shape[0]
+    R, c = T[:3, :3], T[:3, 3]
+    VT = np.ascontiguousarray(V.T)
+    A0, A1, A2 = VT[:, F[:, 0]], VT[:, F[:, 1]], VT[:, F[:, 2]]  # (3, t) corners
+    # face normals and areas from one cross product (the mesh's cached ones cost a full geometry
+    # pass each, and a filter builds a new mesh every linearization)
+    e1, e2 = A1 - A0, A2 - A0
+    nrm = np.stack([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]])
+    dbl = np.sqrt(np.einsum("it,it->t", nrm, nrm))
+    view = (A0 + A1 + A2) * (1.0 / 3.0) - c[:, None]
     # cos of the angle between the outward normal and the direction to the sensor
-    cosf = -np.einsum("ij,ij->i", nrm, view) / np.maximum(dbl * np.linalg.norm(view, axis=1), 1e-300)
+    cosf = -np.einsum("it,it->t", nrm, view) / np.maximum(dbl * np.sqrt(np.einsum("it,it->t", view, view)), 1e-300)
     # Cull per triangle first (back faces, grazing, degenerate): a closed surface shows at most half.
     front = np.flatnonzero((cosf > min_cos) & (dbl > 0))
-    fn = nrm[front] / dbl[front, None]
-    # samples s = sum_j b_j V[F[f, j]] of the front triangles: (len(front) * k, 3)
-    S = np.matmul(pattern, tri[front]).reshape(-1, 3)
-    loc = np.repeat(np.arange(front.size), k)  # index into `front`
-    uv, z, Xs = project_points(S, K, T)
-    inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < K.height - 0.5)
-    idx = np.flatnonzero(inside)
+    fn = nrm[:, front] / dbl[front]
+    # samples s = sum_j b_j V[F[f, j]] of the front triangles, sample-minor: (3, len(front) * k)
+    S = (A0[:, front, None] * pattern[:, 0] + A1[:, front, None] * pattern[:, 1]
+         + A2[:, front, None] * pattern[:, 2]).reshape(3, -1)
+    Xs = R.T @ (S - c[:, None])  # sensor frame
+    z = Xs[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / z
+    u = K.fx * Xs[0] * inv + K.cx
+    v = K.fy * Xs[1] * inv + K.cy
+    idx = np.flatnonzero((z > 0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5))
     n_cand = int(idx.size)
-    d, exact, pix = lookup_depth(D, uv[idx], bilinear=bilinear, max_jump=gate)
-    # p: on the ray through s when interpolated there, else the nearest pixel's own return
-    ray = np.where(exact[:, None], Xs[idx] / z[idx, None],
-                   np.column_stack([(pix[:, 0] - K.cx) / K.fx, (pix[:, 1] - K.cy) / K.fy, np.ones(idx.size)]))
-    P = (d[:, None] * ray) @ T[:3, :3].T + c
-    diff = P - S[idx]
-    keep = (d > 0) & (np.einsum("ij,ij->i", diff, diff) <= gate * gate)
-    idx, P, pix, diff = idx[keep], P[keep], pix[keep], diff[keep]
-    lf = loc[idx]
+    d, exact, ui, vi = _lookup(D, u[idx], v[idx], bilinear, gate)
+    # p: on the ray through s when interpolated there (d / z_s times s), else the nearest
+    # pixel's own return
+    Xi = Xs[:, idx]
+    ray = np.where(exact, Xi * inv[idx], np.stack([(ui - K.cx) / K.fx, (vi - K.cy) / K.fy, np.ones(idx.size)]))
+    diff = R @ (d * ray - Xi)  # p - s in the world frame
+    keep = (d > 0) & (np.einsum("it,it->t", diff, diff) <= gate * gate)
+    idx, diff, ui, vi = idx[keep], diff[:, keep], ui[keep], vi[keep]
+    lf = idx // k  # index into `front`
     face = front[lf]
     bary = pattern[idx % k]
-    S = S[idx]
+    Si = S[:, idx]
     zs = z[idx]
-    sig = np.full(idx.size, s_scalar) if sig_img is None else sig_img[pix[:, 1], pix[:, 0]]
+    sig = np.full(idx.size, sigma) if np.ndim(sigma) == 0 else sigma[vi, ui]
     if (sig <= 0).any():
         raise InputError("sigma: the noise image must be positive wherever there is a return")
-    nf = fn[lf]
+    nf = fn[:, lf]
     # pixels per row: the image area of the sample's share of its triangle,
     # dA_image = fx fy |n . X| / z^3 dA for a surface element at sensor-frame X with normal n
-    pixels = 0.5 * dbl[face] / k * (K.fx * K.fy) * np.einsum("ij,ij->i", nf, c - S) / zs**3
+    pixels = (0.5 / k * K.fx * K.fy) * dbl[face] * np.einsum("it,it->t", nf, c[:, None] - Si) / zs**3
     m = idx.size
-    # point-to-plane rows (surfkf.measurements.point_to_plane_terms with this attachment)
-    cols = F[face]
+    # point-to-plane rows (surfkf.measurements.point_to_plane_terms with this attachment):
     # n_f . N_k for the three vertices of every front triangle, once per triangle, not per sample
-    Nf = Nd[F[front]]  # (front, 3, 3)
-    fdots = Nf[:, :, 0] * fn[:, None, 0] + Nf[:, :, 1] * fn[:, None, 1] + Nf[:, :, 2] * fn[:, None, 2]
+    Ff = F[front]
+    fdots = np.stack([np.einsum("ti,it->t", Nd[Ff[:, j]], fn) for j in range(3)], axis=1)
     vals = bary * fdots[lf]
     # three distinct vertices per row: the CSR arrays directly, no COO sort
-    H = sp.csr_matrix((vals.ravel(), cols.ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, n))
-    meas = Measurement(H, 1.0 / sig**2, np.einsum("ij,ij->i", nf, diff))
-    return DepthAssociation(meas, face, bary, S, P, sig, pixels, n_cand)
+    H = sp.csr_matrix((vals.ravel(), Ff[lf].ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, n))
+    meas = Measurement(H, 1.0 / sig**2, np.einsum("it,it->t", nf, diff))
+    P = np.ascontiguousarray((Si + diff).T)
+    return DepthAssociation(meas, face, bary, np.ascontiguousarray(Si.T), P, sig, pixels, n_cand)

@@ -44,7 +44,6 @@ Szeliski & Terzopoulos, Appendix B, eq. (35); eqs. (10-12) for the springs the w
 
 from __future__ import annotations
 
-import functools
 
 from dataclasses import dataclass, field
 
@@ -233,12 +232,15 @@ class ParameterEstimate:
     converged: bool = False
 
 
-@functools.lru_cache(maxsize=None)
-def _chi_median(dim: int) -> float:
-    """Median of the chi distribution with ``dim`` degrees of freedom (chi^2 median, square-rooted)."""
-    from scipy.special import gammaincinv  # scipy.stats would cost 0.5 s to import
+#: Medians of the chi distribution with 1, 2, 3 degrees of freedom, ``sqrt(2 gammaincinv(dim / 2,
+#: 1 / 2))`` (tested against scipy): a table, because importing ``scipy.special`` costs 0.1 s,
+#: which a lazy import would charge to a filter's first frame.
+CHI_MEDIAN = {1: 0.6744897501960817, 2: 1.1774100225154747, 3: 1.5381722544550522}
 
-    return float(np.sqrt(2.0 * gammaincinv(0.5 * dim, 0.5)))
+
+def _chi_median(dim: int) -> float:
+    """Median of the chi distribution with ``dim`` (1, 2 or 3) degrees of freedom."""
+    return CHI_MEDIAN[dim]
 
 
 def _bounds(b, name):

@@ -239,3 +239,50 @@ def test_step_along_sensor_rays_removes_the_curvature_bias_of_closest_points():
     assert abs(bias[True]) < 0.2 * bias[False]  # measured 7.7e-6
     with pytest.raises(InputError, match="toward"):
         Fuser(T).step(P[:10], 4e-3, 0.0, toward=U[:9])
+
+
+def test_step_depth_validates_its_inputs_once_and_leaves_the_fuser_unchanged():
+    seq, template, _ = _clean_sequence()
+    fr = seq.frames[0]
+    K_ = fr.camera.intrinsics
+    fu = Fuser(template)
+    fu.step_depth(fr.scan.depth, K_, fr.camera.pose, 2e-4, 0.0)
+    u, done = fu.offsets, fu.frames_done
+    bad_pose = fr.camera.pose.copy()
+    bad_pose[:3, :3] *= 2.0
+    for kwargs in (dict(gate=-1.0), dict(gate=float("nan")), dict(sigma=np.ones((3, 3))), dict(pose=bad_pose),
+                   dict(sigma=np.full((K_.height, K_.width), np.nan)), dict(samples_per_face=3)):
+        args = dict(depth=fr.scan.depth, intrinsics=K_, pose=fr.camera.pose, sigma=2e-4, t=1.0)
+        args.update(kwargs)
+        with pytest.raises(InputError):
+            fu.step_depth(**args)
+        assert fu.frames_done == done and fu.time == 0.0
+        np.testing.assert_array_equal(fu.offsets, u)
+
+
+def test_loose_per_frame_tolerance_stays_close_to_the_exact_filter():
+    """The default per-frame rtol (multigrid, n > DIRECT_THRESHOLD) against solves to 1e-8.
+
+    Each frame leaves a residual of rtol |g| unsolved; the next frame's innovation is computed
+    from the state it left, so the loose filter stays within a small fraction of the estimation
+    error of the exact one (measured: 6 um RMS apart, both 82 um from the truth, sigma 1 mm).
+    """
+    from surfkf.solve import DIRECT_THRESHOLD
+
+    V, F = blob(5)
+    assert V.shape[0] > DIRECT_THRESHOLD
+    seq = static_sequence(V, F, n_views=6, intrinsics=Intrinsics.from_fov(160, 120, 40.0), sigma=1e-3, rng=1)
+    tm = TriMesh(V, F)
+    u_true = 0.002 * (1.0 + 0.5 * tm.vertex_normals[:, 0])
+    template = TriMesh(V - u_true[:, None] * tm.vertex_normals, F)
+    out = {}
+    for rtol in (1e-8, FuseSettings().rtol):
+        fu = Fuser(template, FuseSettings(outliers="off", rtol=rtol))
+        its = [fu.step_depth(fr.scan.depth, fr.camera.intrinsics, fr.camera.pose, 1e-3, fr.time).solver_iterations
+               for fr in seq.frames]
+        out[rtol] = fu.offsets, its
+    (exact, its_exact), (loose, its_loose) = out.values()
+    err = np.sqrt(np.mean((exact - u_true) ** 2))
+    assert sum(its_loose) < 0.2 * sum(its_exact)  # the point of it
+    assert np.sqrt(np.mean((loose - exact) ** 2)) < 0.15 * err
+    assert np.sqrt(np.mean((loose - u_true) ** 2)) < 1.05 * err

@@ -321,3 +321,14 @@ def test_rejects_bad_input():
         robust_terms(TriMesh(V, F), np.zeros((3, 3)), 1e-3)
     with pytest.raises(InputError, match="kind"):
         robust_terms(TriMesh(V, F), np.zeros((3, 3)), m, kind="glue")
+
+
+def test_chi_median_table_equals_the_chi_distribution_median():
+    from scipy.special import gammaincinv
+    from scipy.stats import chi
+
+    from surfkf.robust import CHI_MEDIAN
+
+    for dim, med in CHI_MEDIAN.items():
+        assert med == pytest.approx(np.sqrt(2 * gammaincinv(dim / 2, 0.5)), rel=1e-14)
+        assert chi(dim).cdf(med) == pytest.approx(0.5, abs=1e-13)
