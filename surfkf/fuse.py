@@ -65,7 +65,7 @@ BILINEAR_NOISE = 4.0 / 9.0
 #: this fraction of the mean edge length (RMS over vertices).
 RELINEARIZE_FRACTION = 0.02
 #: The robust model's EM runs on at most this many residuals of a frame (evenly spaced): the
-#: inlier scale to ~1 % (standard error ``1 / sqrt(2 m)``) at half the cost of 8192.
+#: inlier scale to ~1 % (standard error ``1 / sqrt(2 m)``) at half the EM's cost at 8192.
 ROBUST_SAMPLE = 4096
 #: The update solve is direct (a sparse factorization every frame) up to this many vertices and
 #: multigrid above, whose hierarchy is kept from frame to frame: a 2,462-vertex depth frame took

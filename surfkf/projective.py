@@ -165,12 +165,21 @@ def project_points(X, intrinsics, pose) -> tuple[np.ndarray, np.ndarray, np.ndar
     """
     K = _check_intrinsics(intrinsics)
     T = as_pose(pose)
-    Xs = (np.asarray(X, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
-    z = Xs[:, 2]
+    u, v, Xs, _ = _project(np.asarray(X, dtype=np.float64).T, K, T)
+    uv = np.column_stack([u, v])
+    uv[Xs[2] <= 0] = np.nan
+    return uv, Xs[2].copy(), np.ascontiguousarray(Xs.T)
+
+
+def _project(X, K, T):
+    """:func:`project_points` of ``X : (3, m)`` world points: ``(u, v, Xs : (3, m), 1 / z)``.
+
+    Any values where ``z <= 0`` (the caller masks them).
+    """
+    Xs = T[:3, :3].T @ (X - T[:3, 3, None])  # sensor frame
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(z > 0, 1.0 / z, np.nan)
-    uv = np.column_stack([K.fx * Xs[:, 0] * inv + K.cx, K.fy * Xs[:, 1] * inv + K.cy])
-    return uv, z, Xs
+        inv = 1.0 / Xs[2]
+        return K.fx * Xs[0] * inv + K.cx, K.fy * Xs[1] * inv + K.cy, Xs, inv
 
 
 def lookup_depth(depth, uv, *, bilinear: bool = True, max_jump: float = np.inf):
@@ -317,12 +326,8 @@ def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> De
     # samples s = sum_j b_j V[F[f, j]] of the front triangles, sample-minor: (3, len(front) * k)
     S = (A0[:, front, None] * pattern[:, 0] + A1[:, front, None] * pattern[:, 1]
          + A2[:, front, None] * pattern[:, 2]).reshape(3, -1)
-    Xs = R.T @ (S - c[:, None])  # sensor frame
+    u, v, Xs, inv = _project(S, K, T)
     z = Xs[2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / z
-    u = K.fx * Xs[0] * inv + K.cx
-    v = K.fy * Xs[1] * inv + K.cy
     idx = np.flatnonzero((z > 0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5))
     n_cand = int(idx.size)
     d, exact, ui, vi = _lookup(D, u[idx], v[idx], bilinear, gate)

@@ -44,7 +44,6 @@ Szeliski & Terzopoulos, Appendix B, eq. (35); eqs. (10-12) for the springs the w
 
 from __future__ import annotations
 
-
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -238,11 +237,6 @@ class ParameterEstimate:
 CHI_MEDIAN = {1: 0.6744897501960817, 2: 1.1774100225154747, 3: 1.5381722544550522}
 
 
-def _chi_median(dim: int) -> float:
-    """Median of the chi distribution with ``dim`` (1, 2 or 3) degrees of freedom."""
-    return CHI_MEDIAN[dim]
-
-
 def _bounds(b, name):
     try:
         lo, hi = (float(v) for v in b)
@@ -337,7 +331,7 @@ def estimate_parameters(
     if ehi >= 1:
         raise InputError(f"epsilon_bounds: upper bound must be < 1, got {ehi}")
     eps = float(np.clip(as_positive(epsilon, "epsilon", allow_zero=True), elo, ehi))
-    cmed = _chi_median(dim)
+    cmed = CHI_MEDIAN[dim]
     if sigma is None:
         robust = float(np.median(r)) / cmed
         if not robust > 0:
