@@ -67,11 +67,6 @@ RELINEARIZE_FRACTION = 0.02
 #: The robust model's EM runs on at most this many residuals of a frame (evenly spaced): the
 #: inlier scale to ~1 % (standard error ``1 / sqrt(2 m)``) at half the EM's cost at 8192.
 ROBUST_SAMPLE = 4096
-#: The update solve is direct (a sparse factorization every frame) up to this many vertices and
-#: multigrid above, whose hierarchy is kept from frame to frame: a 2,462-vertex depth frame took
-#: 56 ms direct and 15 ms by multigrid at the same chamfer (``scripts/bench_fuse_speed.py
-#: --quick``), far below ``surfkf.solve.DIRECT_THRESHOLD``, the crossover of one-off solves.
-FUSE_DIRECT_THRESHOLD = 1000
 #: Default association gate of depth frames: the larger of this many sigmas and ...
 GATE_SIGMAS = 20.0
 #: ... this many mean edge lengths.
@@ -288,8 +283,7 @@ class Fuser:
         s0 = 1e-9 * info_density * self.template.vertex_areas
         self.kf = InformationKalmanFilter(
             K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
-            order=prior_order(st.prior), rtol=st.rtol, method="sa" if n > FUSE_DIRECT_THRESHOLD else "direct",
-            **self._near_null(),
+            order=prior_order(st.prior), rtol=st.rtol, **self._near_null(),
         )
         # The hierarchy comes from a data-independent matrix (prior plus the typical data
         # information per vertex), so a resumed run rebuilds exactly the same one.

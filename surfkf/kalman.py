@@ -78,6 +78,11 @@ __all__ = ["UpdateInfo", "InformationKalmanFilter", "memory_model"]
 
 #: ``information='dense'`` refuses states larger than this (an N x N float64 array each).
 DENSE_LIMIT = 6000
+#: ``direct_threshold`` of the update solver (:class:`surfkf.solve.MapSolver`, ``method='auto'``):
+#: it is updated every frame, and a direct solver refactorizes each time while multigrid keeps its
+#: hierarchy.  Measured on 640x480 depth frames (``scripts/bench_fuse_speed.py --quick``): a
+#: 2,462-vertex frame 56 ms direct, 15 ms by multigrid, at the same chamfer.
+UPDATE_DIRECT_THRESHOLD = 1000
 
 _MODES = ("dense", "sparse", "diagonal")
 
@@ -255,8 +260,9 @@ class InformationKalmanFilter:
         Information of ``v0`` (``'dense'`` mode with a mass only).
     **solver_options
         Forwarded to :class:`surfkf.solve.MapSolver` for the update solve (``method``, ``order``,
-        ``coordinates``, ``rtol``, ``maxiter``, ``strict``).  The hierarchy is built on the first
-        non-empty frame and reused (:meth:`MapSolver.update`) on every later one.
+        ``coordinates``, ``rtol``, ``maxiter``, ``strict``, ``direct_threshold``: default
+        :data:`UPDATE_DIRECT_THRESHOLD`).  The hierarchy is built on the first non-empty frame
+        and reused (:meth:`MapSolver.update`) on every later one.
 
     Attributes
     ----------
@@ -340,7 +346,7 @@ class InformationKalmanFilter:
             self._Sd[self._pos, self._pos] = S0m.toarray()
             if order == 2:
                 self._Sd[:n, :n] = np.diag(_per_node(velocity_information, n, "velocity_information", allow_zero=False))
-        self._solver_options = dict(solver_options)
+        self._solver_options = {"direct_threshold": UPDATE_DIRECT_THRESHOLD, **solver_options}
         self._solver: MapSolver | None = None
 
     # -- state ------------------------------------------------------------------------------

@@ -55,7 +55,8 @@ __all__ = [
 #: refactorization costs seconds (measured: 11 s per frame at 1912 coarse unknowns).
 COARSE_SOLVER = "splu"
 
-#: Systems with at most this many unknowns are solved directly by ``method="auto"``.
+#: Systems with at most this many unknowns are solved directly by ``method="auto"`` (the
+#: crossover of one-off solves; see ``direct_threshold`` of :class:`MapSolver`).
 DIRECT_THRESHOLD = 4000
 
 #: Smoothed aggregation coarsens until at most this many aggregates remain (each carries one
@@ -566,7 +567,7 @@ class MapSolver:
         ``'rs'``: classical (Ruge-Stuben) AMG.  ``'sa'``: smoothed aggregation with near-null
         space and energy prolongation smoothing (needed for thin plate, order 2).  ``'geometric'``:
         regular-grid multigrid (needs ``grid_shape``; for membrane-type grid systems).
-        ``'auto'``: ``'direct'`` for ``n <= DIRECT_THRESHOLD``, else ``'sa'``; for ``order == 1``
+        ``'auto'``: ``'direct'`` for ``n <= direct_threshold``, else ``'sa'``; for ``order == 1``
         with the constants as near-null space (``coordinates`` unused, unless
         ``near_null_space`` is given), for higher orders with ``B = [1, coordinates]``.
     order : int
@@ -582,6 +583,11 @@ class MapSolver:
         Maximum CG iterations per right-hand side.
     strict : bool
         Raise :class:`~surfkf.errors.ConvergenceError` when ``rtol`` is not reached.
+    direct_threshold : int
+        Largest ``n`` that ``'auto'`` solves directly.  A direct solver refactorizes on every
+        :meth:`update` while multigrid keeps its interpolation, so a solver that is updated
+        many times (a filter, once per frame) pays off from far fewer unknowns than
+        :data:`DIRECT_THRESHOLD`, the crossover of one-off solves.
     grid_shape : tuple of int, optional
         Node counts of the regular grid the unknowns live on (C order), for
         ``method='geometric'``: multilinear interpolation between every-other-node grids
@@ -612,6 +618,7 @@ class MapSolver:
         strict: bool = False,
         fixed=None,
         grid_shape=None,
+        direct_threshold: int = DIRECT_THRESHOLD,
     ):
         self.A = _as_square_csr(A)
         n = self.A.shape[0]
@@ -624,7 +631,10 @@ class MapSolver:
                                  f"got {grid_shape!r}")
             self._grid_shape = tuple(int(v) for v in grid_shape)
         if method == "auto":
-            method = "direct" if n <= DIRECT_THRESHOLD else "sa"
+            if isinstance(direct_threshold, bool) or not isinstance(direct_threshold, (int, np.integer)) \
+                    or direct_threshold < 0:
+                raise InputError(f"direct_threshold: expected a non-negative integer, got {direct_threshold!r}")
+            method = "direct" if n <= direct_threshold else "sa"
             if order <= 1:
                 # A membrane penalizes x and y: only the constants are near-null, and every extra
                 # candidate would add a coarse unknown per aggregate (measured 4x slower per scan).

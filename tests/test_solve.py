@@ -405,3 +405,24 @@ def test_tilted_planar_mesh_coordinates_give_a_full_rank_near_null_space():
         assert info.converged and info.iterations < 60
     with pytest.raises(InputError, match="zero"):
         MapSolver(A, order=2, near_null_space=np.zeros((V.shape[0], 2)), method="sa")
+
+
+def test_auto_solves_directly_up_to_its_threshold_and_the_filter_sets_a_lower_one():
+    from surfkf.kalman import UPDATE_DIRECT_THRESHOLD, InformationKalmanFilter
+    from surfkf.solve import DIRECT_THRESHOLD
+
+    K = membrane_energy_grid((40, 40))  # 1600 unknowns: between the two thresholds
+    A = (K + sp.identity(K.shape[0])).tocsr()
+    assert UPDATE_DIRECT_THRESHOLD < A.shape[0] <= DIRECT_THRESHOLD
+    assert MapSolver(A).method == "direct"
+    assert MapSolver(A, direct_threshold=A.shape[0] - 1).method == "sa"
+    assert MapSolver(A, direct_threshold=A.shape[0]).method == "direct"
+    for bad in (-1, 2.5, True, "10"):
+        with pytest.raises(InputError):
+            MapSolver(A, direct_threshold=bad)
+    b = np.random.default_rng(0).standard_normal(A.shape[0])
+    H, d = sp.identity(A.shape[0], format="csr"), b
+    for options, method in (({}, "sa"), ({"direct_threshold": DIRECT_THRESHOLD}, "direct")):
+        kf = InformationKalmanFilter(K, None, np.zeros(A.shape[0]), 1.0, information="diagonal", **options)
+        info = kf.update(H, 1.0, d)
+        assert info.method == method
