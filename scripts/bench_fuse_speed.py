@@ -19,7 +19,9 @@ template, low-pass filtered; ``--template sphere3``: a sphere fitted to the firs
 this benchmark's template before); building it is not timed (TSDF's volume allocation is not
 either).  Accuracy: :func:`surfkf.metrics.compare_meshes`
 against the ground truth (chamfer = mean of accuracy and completeness, F-score at 1 mm).
-Per-frame seconds are wall-clock means over the frames; the ratio is to TSDF's per-frame time.
+Per-frame seconds are wall-clock means over the frames of the better of two runs for every
+method (the first run warms up: open3d's allocations; surfkf's compiled kernels, loaded from
+numba's cache, and scipy's imports); the ratio is to TSDF's per-frame time.
 """
 
 from __future__ import annotations
@@ -144,11 +146,14 @@ def main(argv=None) -> int:
         for mode in ("step", "step_depth"):
             if mode == "step" and args.skip_step:
                 continue
-            Vr, sec, lin = run_fuser(tm, seq, args.sigma, mode, settings, depth_options)
+            # best of two runs, as TSDF: the first one loads the compiled kernels (numba) and warms scipy
+            runs = [run_fuser(tm, seq, args.sigma, mode, settings, depth_options) for _ in range(2)]
+            Vr, sec, lin = min(runs, key=lambda run: run[1].sum())
             ch, f1 = score(Vr, tm.F, V, F, n_samples)
             rows.append((mode, tm.n_vertices, f"edge {voxel * 1e3:.2f} mm", sec.mean(), sec.mean() / t_tsdf, ch, f1,
                          f"median frame {np.median(sec):.3f} s = {np.median(sec) / t_tsdf:.2f}x TSDF, first frame "
-                         f"(builds the filter) {sec[0]:.3f} s, {lin.mean():.2f} lin/frame"))
+                         f"(builds the filter) {sec[0]:.3f} s ({runs[0][1][0]:.3f} s in the first run), "
+                         f"{lin.mean():.2f} lin/frame"))
     print(f"\nblob(6), {views} views 640x480, sigma {args.sigma * 1e3:g} mm, {args.outliers:.0%} outliers; "
           f"settings {kw or 'defaults'}; step_depth {depth_options}\n")
     print("| method | vertices | spacing | s / frame | x TSDF | chamfer (mm) | F@1mm | notes |")

@@ -20,7 +20,7 @@ fi
 # The installed surfkf must be this checkout (an editable install of another clone would test other code).
 here=$(cd surfkf && pwd -P)
 installed=$("$PY" -I -c "import os, surfkf; print(os.path.realpath(os.path.dirname(surfkf.__file__)))" 2>/dev/null || true)
-if ! "$PY" -c "import surfkf, open3d, pyamg, trimesh, pytest, matplotlib" >/dev/null 2>&1 \
+if ! "$PY" -c "import surfkf, open3d, pyamg, trimesh, numba, pytest, matplotlib" >/dev/null 2>&1 \
    || [ "$installed" != "$here" ] || [ "${SURFKF_REINSTALL:-0}" = 1 ]; then
   echo "[setup] installing surfkf and its Python dependencies"
   "$PY" -m pip install -q --disable-pip-version-check -e ".[test,plot]"

@@ -65,8 +65,9 @@ BILINEAR_NOISE = 4.0 / 9.0
 #: this fraction of the mean edge length (RMS over vertices).
 RELINEARIZE_FRACTION = 0.02
 #: The robust model's EM runs on at most this many residuals of a frame (evenly spaced): the
-#: inlier scale to ~1 % (standard error ``1 / sqrt(2 m)``) at half the EM's cost at 8192.
-ROBUST_SAMPLE = 4096
+#: inlier scale to ~1.6 % (standard error ``1 / sqrt(2 m)``) and the outlier fraction to
+#: ``sqrt(eps (1 - eps) / m)`` (0.005 at 5 %), at 0.6x the EM's cost at 4096.
+ROBUST_SAMPLE = 2048
 #: Default association gate of depth frames: the larger of this many sigmas and ...
 GATE_SIGMAS = 20.0
 #: ... this many mean edge lengths.

@@ -191,15 +191,14 @@ def _as_measurement_matrix(H, n: int) -> sp.csr_matrix:
     return H
 
 
-def _as_weights(Rinv, m: int) -> sp.csr_matrix:
-    """``R^-1`` as a sparse ``(m, m)``: from a scalar, ``(m,)`` weights or a sparse matrix."""
+def _as_weights(Rinv, m: int):
+    """``R^-1``: ``(m,)`` weights from a scalar or a vector, or a sparse ``(m, m)`` matrix."""
     if sp.issparse(Rinv):
         Ri = _as_stiffness(Rinv, "Rinv", m)
         if Ri.nnz and Ri.diagonal().min() < 0:
             raise InputError("Rinv: has negative diagonal entries")
         return Ri
-    r = _per_node(Rinv, m, "Rinv", allow_zero=True)
-    return sp.diags(r).tocsr()
+    return _per_node(Rinv, m, "Rinv", allow_zero=True)
 
 
 def _as_data(d, m: int, k: int | None) -> np.ndarray:
@@ -544,7 +543,7 @@ class InformationKalmanFilter:
             self._Sd[self._pos, self._pos] += W.toarray()
         elif self.information == "diagonal":
             # S'_+ = S'_- + lump(H^T R^-1 H)
-            self._s = self._s + _lump(W, self.data_information)
+            self._s = self._s + W[self.data_information]
         else:
             # S'_+ = S'_- + H^T R^-1 H
             self._Sp = (self._Sp + W).tocsr()
@@ -560,20 +559,61 @@ class InformationKalmanFilter:
         x, _, info = self._posterior(H, Rinv, d, x0, rtol)
         return x[self._pos].copy(), info
 
-    def _prior_plus_diagonal(self, s) -> sp.csr_matrix:
-        """``K_s + diag(s)`` from a cached copy of ``K_s`` with explicit diagonal (one sparse add less)."""
+    def _prior_pattern(self) -> sp.csr_matrix:
+        """``K_s`` with an explicit diagonal, sorted (built once): the pattern of every update matrix."""
         if self._Kd is None:
             Kd = (self.K_s + sp.identity(self.n, format="csr")).tocsr()
             Kd.sort_indices()
             row = np.repeat(np.arange(self.n), np.diff(Kd.indptr))
             self._Kd_pos = np.flatnonzero(Kd.indices == row)
             self._Kd, self._Kd_diag = Kd, self.K_s.diagonal().copy()
-        A = self._Kd.copy()
-        A.data[self._Kd_pos] = self._Kd_diag + s
-        return A
+        return self._Kd
+
+    def _prior_plus_diagonal(self, s, W=None) -> sp.csr_matrix:
+        """``K_s + diag(s) (+ W)``, ``W`` given by its values on :meth:`_prior_pattern`.
+
+        The index arrays are copies: the solver may edit its matrix (e.g. drop explicit zeros).
+        """
+        Kd = self._prior_pattern()
+        data = Kd.data.copy()
+        data[self._Kd_pos] = self._Kd_diag + s
+        if W is not None:
+            data += W
+        return sp.csr_matrix((data, Kd.indices.copy(), Kd.indptr.copy()), shape=Kd.shape)
+
+    def _data_information(self, H, Ri):
+        """``W = H^T R^-1 H`` (eq. 27) and ``g``'s operator ``H^T R^-1``.
+
+        Returns ``(W, HtRi)``: in 'diagonal' mode with a diagonal ``R^-1`` and ``W`` inside
+        ``K_s``'s pattern (rows coupling one element's nodes), ``W`` is its values on
+        :meth:`_prior_pattern` (one compiled pass, :func:`surfkf.normal_equations.information_on_pattern`)
+        and ``HtRi`` is ``None``; otherwise ``W`` is a csr matrix.
+        """
+        if isinstance(Ri, np.ndarray) and self.information == "diagonal":
+            from .normal_equations import information_on_pattern
+
+            W = information_on_pattern(H, Ri, self._prior_pattern())
+            if W is not None:
+                return W, None
+        if isinstance(Ri, np.ndarray):  # diagonal R^-1: scale H's rows in place of a sparse product
+            HtRi = sp.csr_matrix((H.data * np.repeat(Ri, np.diff(H.indptr)), H.indices, H.indptr), shape=H.shape).T.tocsr()
+        else:
+            HtRi = (H.T @ Ri).tocsr()
+        return (HtRi @ H).tocsr(), HtRi
+
+    def _lumps(self, W) -> dict:
+        """Row sums of ``|W|`` and the diagonal of ``W`` (:func:`_lump`), for a csr ``W`` or its pattern values."""
+        if not isinstance(W, np.ndarray):
+            return {rule: _lump(W, rule) for rule in ("rowsum", "diagonal")}
+        Kd = self._Kd  # every row holds its diagonal: no empty segment in reduceat
+        return {"rowsum": np.add.reduceat(np.abs(W), Kd.indptr[:-1]), "diagonal": W[self._Kd_pos]}
 
     def _posterior(self, H, Rinv, d, x0, rtol):
-        """``(x_+, W = H^T R^-1 H or None for an empty frame, UpdateInfo)``; no state change."""
+        """``(x_+, W or None for an empty frame, UpdateInfo)``; no state change.
+
+        ``W`` is ``H^T R^-1 H`` as a csr matrix ('sparse', 'dense') or, in 'diagonal' mode, its
+        lumped forms (:meth:`_lumps`), all the update needs.
+        """
         t0 = time.perf_counter()
         n = self.n
         H = _as_measurement_matrix(H, n)
@@ -586,16 +626,10 @@ class InformationKalmanFilter:
         # d - H u: the residual (spring extensions), eq. (25)
         r = d - H @ u
         before = _rms(r)
-        if isinstance(H, sp.csr_matrix) and Ri.nnz == m and (Ri.indices == np.arange(m)).all():
-            # diagonal R^-1: scale H's rows in place of a sparse product
-            Hs = sp.csr_matrix((H.data * np.repeat(Ri.data, np.diff(H.indptr)), H.indices, H.indptr), shape=H.shape)
-            HtRi = Hs.T.tocsr()
-        else:
-            HtRi = (H.T @ Ri).tocsr()
         # W = H^T R^-1 H, the data information (eq. 27)
-        W = (HtRi @ H).tocsr()
+        W, HtRi = self._data_information(H, Ri)
         # g = H^T R^-1 (d - H u), the spring forces (eq. 11)
-        g = HtRi @ r
+        g = HtRi @ r if HtRi is not None else H.T @ (Ri.reshape((m,) + (1,) * (r.ndim - 1)) * r)
         if self.information == "dense":
             pp = self._pos
             S = self._Ks_dense + self._Sd
@@ -613,9 +647,15 @@ class InformationKalmanFilter:
             x = self._x + dx
             iterations, converged, res, method = 0, True, 0.0, "dense"
         else:
+            lumped = None
             if self.information == "diagonal":
                 # (K_s + S'_- + H^T R^-1 H) du = H^T R^-1 (d - H u)   (eq. 29; exact data term)
-                A = (self._prior_plus_diagonal(self._s) + W).tocsr()
+                if isinstance(W, np.ndarray):
+                    A = self._prior_plus_diagonal(self._s, W)
+                else:
+                    A = (self._prior_plus_diagonal(self._s) + W).tocsr()
+                W = self._lumps(W)
+                lumped = self._s + W["rowsum"]
             else:
                 A = (self.K_s + self._Sp + W).tocsr()
             if self._solver is None:
@@ -623,7 +663,6 @@ class InformationKalmanFilter:
             else:
                 # same unknowns every frame: keep the hierarchy; its coarse levels see the
                 # time-varying part lumped to a diagonal (S' is one already)
-                lumped = (self._s + _lump(W, "rowsum")) if self.information == "diagonal" else None
                 self._solver.update(A, lumped=lumped)
             du0 = None
             if x0 is not None:

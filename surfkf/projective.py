@@ -302,62 +302,25 @@ def depth_noise(sigma, depth):
 
 
 def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> DepthAssociation:
-    """:func:`projective_association` on validated inputs (a filter validates a frame once).
+    """:func:`projective_association` on validated inputs (``sigma`` a float or an image).
 
-    Coordinates are kept as ``(3, m)`` rows: every step is then a few passes over contiguous
-    arrays (2x faster than ``(m, 3)`` column arithmetic at 10k triangles).
+    The loop is compiled (:func:`surfkf.association_kernel.associate_rows`), imported here so
+    that only depth fusion pays numba's import.
     """
-    k = pattern.shape[0]
-    n = V.shape[0]
-    R, c = T[:3, :3], T[:3, 3]
-    VT = np.ascontiguousarray(V.T)
-    A0, A1, A2 = VT[:, F[:, 0]], VT[:, F[:, 1]], VT[:, F[:, 2]]  # (3, t) corners
-    # face normals and areas from one cross product (the mesh's cached ones cost a full geometry
-    # pass each, and a filter builds a new mesh every linearization)
-    e1, e2 = A1 - A0, A2 - A0
-    nrm = np.stack([e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]])
-    dbl = np.sqrt(np.einsum("it,it->t", nrm, nrm))
-    view = (A0 + A1 + A2) * (1.0 / 3.0) - c[:, None]
-    # cos of the angle between the outward normal and the direction to the sensor
-    cosf = -np.einsum("it,it->t", nrm, view) / np.maximum(dbl * np.sqrt(np.einsum("it,it->t", view, view)), 1e-300)
-    # Cull per triangle first (back faces, grazing, degenerate): a closed surface shows at most half.
-    front = np.flatnonzero((cosf > min_cos) & (dbl > 0))
-    fn = nrm[:, front] / dbl[front]
-    # samples s = sum_j b_j V[F[f, j]] of the front triangles, sample-minor: (3, len(front) * k)
-    S = (A0[:, front, None] * pattern[:, 0] + A1[:, front, None] * pattern[:, 1]
-         + A2[:, front, None] * pattern[:, 2]).reshape(3, -1)
-    u, v, Xs, inv = _project(S, K, T)
-    z = Xs[2]
-    idx = np.flatnonzero((z > 0) & (u >= -0.5) & (u < K.width - 0.5) & (v >= -0.5) & (v < K.height - 0.5))
-    n_cand = int(idx.size)
-    d, exact, ui, vi = _lookup(D, u[idx], v[idx], bilinear, gate)
-    # p: on the ray through s when interpolated there (d / z_s times s), else the nearest
-    # pixel's own return
-    Xi = Xs[:, idx]
-    ray = np.where(exact, Xi * inv[idx], np.stack([(ui - K.cx) / K.fx, (vi - K.cy) / K.fy, np.ones(idx.size)]))
-    diff = R @ (d * ray - Xi)  # p - s in the world frame
-    keep = (d > 0) & (np.einsum("it,it->t", diff, diff) <= gate * gate)
-    idx, diff, ui, vi = idx[keep], diff[:, keep], ui[keep], vi[keep]
-    lf = idx // k  # index into `front`
-    face = front[lf]
-    bary = pattern[idx % k]
-    Si = S[:, idx]
-    zs = z[idx]
-    sig = np.full(idx.size, sigma) if np.ndim(sigma) == 0 else sigma[vi, ui]
+    from .association_kernel import associate_rows
+
+    def ro(a, dtype=np.float64):  # read-only contiguous views: one compiled signature for every caller
+        a = np.ascontiguousarray(a, dtype=dtype).view()
+        a.flags.writeable = False
+        return a
+
+    sig_img = ro(sigma) if np.ndim(sigma) else ro(np.zeros((0, 0)))
+    n_cand, face, sample, S, P, sig, pixels, r, hv = associate_rows(
+        ro(V), ro(F, np.int64), ro(Nd), ro(D), float(K.fx), float(K.fy), float(K.cx), float(K.cy), ro(T[:3, :3]),
+        ro(T[:3, 3]), sig_img, 1.0 if sig_img.size else float(sigma), float(gate), ro(pattern), bool(bilinear),
+        float(min_cos))
     if (sig <= 0).any():
         raise InputError("sigma: the noise image must be positive wherever there is a return")
-    nf = fn[:, lf]
-    # pixels per row: the image area of the sample's share of its triangle,
-    # dA_image = fx fy |n . X| / z^3 dA for a surface element at sensor-frame X with normal n
-    pixels = (0.5 / k * K.fx * K.fy) * dbl[face] * np.einsum("it,it->t", nf, c[:, None] - Si) / zs**3
-    m = idx.size
-    # point-to-plane rows (surfkf.measurements.point_to_plane_terms with this attachment):
-    # n_f . N_k for the three vertices of every front triangle, once per triangle, not per sample
-    Ff = F[front]
-    fdots = np.stack([np.einsum("ti,it->t", Nd[Ff[:, j]], fn) for j in range(3)], axis=1)
-    vals = bary * fdots[lf]
-    # three distinct vertices per row: the CSR arrays directly, no COO sort
-    H = sp.csr_matrix((vals.ravel(), Ff[lf].ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, n))
-    meas = Measurement(H, 1.0 / sig**2, np.einsum("it,it->t", nf, diff))
-    P = np.ascontiguousarray((Si + diff).T)
-    return DepthAssociation(meas, face, bary, np.ascontiguousarray(Si.T), P, sig, pixels, n_cand)
+    m = face.size
+    H = sp.csr_matrix((hv.ravel(), F[face].ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, V.shape[0]))
+    return DepthAssociation(Measurement(H, 1.0 / sig**2, r), face, pattern[sample], S, P, sig, pixels, int(n_cand))

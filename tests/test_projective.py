@@ -2,11 +2,12 @@
 
 import numpy as np
 import pytest
+from association_reference import reference_association
 
 from surfkf.errors import InputError
 from surfkf.fuse import Fuser, FuseSettings
 from surfkf.measurements import point_to_plane_terms
-from surfkf.projective import face_sample_pattern, lookup_depth, project_points, projective_association
+from surfkf.projective import MIN_COS, face_sample_pattern, lookup_depth, project_points, projective_association
 from surfkf.shapes import blob, grid_patch
 from surfkf.simulate import Intrinsics, backproject_depth, static_sequence
 from surfkf.surface import Attachment, TriMesh
@@ -102,6 +103,29 @@ def test_back_faces_points_behind_outside_missing_and_far_get_no_rows():
     uv, _, _ = project_points(a.samples, K, EYE)
     assert 0 < a.m < half.n_faces * 4 and a.n_candidates == a.m
     assert (uv >= -0.5).all() and (uv[:, 0] < K.width - 0.5).all() and (uv[:, 1] < K.height - 0.5).all()
+
+
+
+@pytest.mark.parametrize("bilinear, k, image_noise", [(True, 4, False), (False, 1, True), (True, 9, True)])
+def test_compiled_association_gives_the_rows_of_the_vectorized_reference(bilinear, k, image_noise):
+    # a noisy blob frame with outliers, self-occlusion and depth edges; a template 1 mm off
+    V, F = blob(3)
+    Kb = Intrinsics.from_fov(160, 120, 40.0)
+    fr = static_sequence(V, F, n_views=3, intrinsics=Kb, sigma=1e-3, outlier_fraction=0.05, rng=2).frames[1]
+    mesh = TriMesh(V, F)
+    mesh = TriMesh(V - 1e-3 * mesh.vertex_normals, F)
+    D, T = fr.scan.depth, fr.camera.pose
+    sigma = np.random.default_rng(0).uniform(5e-4, 2e-3, D.shape) if image_noise else 1e-3
+    a = projective_association(mesh, D, Kb, T, sigma, gate=0.01, samples_per_face=k, bilinear=bilinear)
+    n_cand, face, bary, S, P, sig, pixels, r, H = reference_association(
+        mesh.V, mesh.F, mesh.vertex_normals, D, Kb, T, sigma, 0.01, face_sample_pattern(k), bilinear, MIN_COS)
+    assert a.m > 300 and a.n_candidates == n_cand > a.m  # the gate rejected some
+    np.testing.assert_array_equal(a.face, face)
+    np.testing.assert_array_equal(a.bary, bary)
+    np.testing.assert_array_equal(a.sigma, sig)
+    for got, want in ((a.samples, S), (a.points, P), (a.measurement.r, r), (a.measurement.H.toarray(), H.toarray())):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(a.pixels, pixels, rtol=1e-12)
 
 
 def test_pose_moves_the_sensor():

@@ -1,0 +1,96 @@
+"""The data information ``W = H^T R^-1 H`` (eq. 27) accumulated on a fixed sparsity pattern.
+
+A frame's rows couple only the nodes of one element (a triangle's three corners), so ``W``'s
+pattern lies inside that of the prior stiffness ``K_s`` (which couples each node with its
+element neighbours, or more).  Accumulating ``W`` straight into ``K_s``'s pattern replaces
+two sparse matrix products and a sparse sum per frame (transpose, ``H^T R^-1 H``, ``K + W``:
+3.8-5 ms on a 10k-node frame of 25k rows) by one pass over the rows (1.8-1.9 ms with a
+thin-plate prior), and the system matrix is ``K_s``'s pattern with new values.
+
+numba compiles the loop on first use and caches it beside this file (see
+:mod:`surfkf.association_kernel`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from numba import njit
+
+__all__ = ["information_on_pattern"]
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
+    """``W``'s values on the pattern ``(Ap, Ai)`` (sorted rows), or an empty array if it misses an entry.
+
+    Consecutive rows on the same nodes (the samples of one triangle) reuse the positions found
+    for the first: the searches, not the products, are the cost.
+    """
+    W = np.zeros(nnz)
+    cap = 8
+    pos = np.empty(cap * cap, np.int64)
+    prev = np.full(cap, -1, np.int64)
+    prev_c = -1
+    for i in range(Hp.size - 1):
+        p0 = Hp[i]
+        c = Hp[i + 1] - p0
+        same = c == prev_c
+        if same:
+            for p in range(c):
+                if Hi[p0 + p] != prev[p]:
+                    same = False
+                    break
+        if not same:
+            if c > cap:
+                cap = c
+                pos = np.empty(cap * cap, np.int64)
+                prev = np.empty(cap, np.int64)
+            for p in range(c):
+                prev[p] = Hi[p0 + p]
+                lo, length = Ap[Hi[p0 + p]], Ap[Hi[p0 + p] + 1] - Ap[Hi[p0 + p]]
+                for q in range(c):
+                    b = Hi[p0 + q]
+                    base, m = lo, length
+                    while m > 1:  # branch-free lower bound: the row's length fixes the steps
+                        half = m >> 1
+                        base = base + half if Ai[base + half] <= b else base
+                        m -= half
+                    if m < 1 or Ai[base] != b:
+                        return np.zeros(0)
+                    pos[p * c + q] = base
+            prev_c = c
+        for p in range(c):
+            va = Hx[p0 + p] * ri[i]
+            for q in range(c):
+                W[pos[p * c + q]] += va * Hx[p0 + q]
+    return W
+
+
+def information_on_pattern(H: sp.csr_matrix, rinv: np.ndarray, pattern: sp.csr_matrix) -> np.ndarray | None:
+    """``H^T diag(rinv) H`` as values on the pattern of ``pattern``.
+
+    Parameters
+    ----------
+    H : (m, n) csr_matrix
+        Measurement matrix (duplicate entries in a row are summed, as in a product).
+    rinv : (m,) float64
+        Row weights (the diagonal of ``R^-1``).
+    pattern : (n, n) csr_matrix
+        Sorted indices; its index arrays define the output's positions.
+
+    Returns
+    -------
+    (pattern.nnz,) float64 or None
+        ``W.data`` on ``pattern``'s positions (``csr_matrix((W, pattern.indices,
+        pattern.indptr))`` is ``H^T diag(rinv) H``), or ``None`` when ``W`` has an entry outside
+        the pattern.
+    """
+    if not pattern.has_sorted_indices:
+        raise ValueError("pattern: expected sorted column indices")
+    if pattern.nnz == 0:
+        return np.zeros(0) if H.nnz == 0 else None
+    # index arrays as they are (int32 or int64: numba compiles one version for each)
+    W = _accumulate(H.indptr, H.indices, np.asarray(H.data, dtype=np.float64), np.asarray(rinv, dtype=np.float64),
+                    pattern.indptr, pattern.indices, int(pattern.nnz))
+    return W if W.size == pattern.nnz else None
