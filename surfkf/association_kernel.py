@@ -1,15 +1,16 @@
 """Compiled inner loop of the projective data association (:mod:`surfkf.projective`).
 
-One pass over the triangles: cull the back faces, place each triangle's samples, project
-them, read the depth (bilinear where the four neighbours agree), gate, and write the row.
+Two passes over the triangles: cull the back faces (which sizes the row buffers), then place
+each front triangle's samples, project them, read the depth (bilinear where the four
+neighbours agree), gate, and write the row.
 Written as a loop because the vectorized form is a chain of ~40 whole-array passes and
 gathers over ``(3, F k)`` arrays: 14 ms against 1.6 ms per call on a 10k-vertex surface in a
 640x480 frame (25k rows, the same rows to rounding; ``tests/test_projective.py`` checks the
 rows against the vectorized reference in ``tests/association_reference.py``).
 
-numba compiles the loop on first use and caches the machine code beside this file
-(``__pycache__``; elsewhere when that is read-only): a few seconds once per installation,
-then ~0.3 s to load per process.
+numba compiles the loop on first use and caches the machine code (:func:`surfkf.jit.compiled`):
+3.4 s once per installation for this loop and :mod:`surfkf.normal_equations`, then 0.45 s per
+process (numba's import and loading the cache).
 
 The arithmetic, per triangle ``(A0, A1, A2)`` with unit normal ``n`` (``2 area = |e1 x e2|``)
 and per sample ``s = sum_j b_j A_j`` at sensor-frame position ``X = R^T (s - c)``:
@@ -25,10 +26,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .jit import compiled
 
 
-@njit(cache=True, nogil=True)
+@compiled
 def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, pattern, bilinear, min_cos):
     """Rows of :func:`surfkf.projective.projective_association` (inputs validated by the caller).
 
@@ -67,7 +68,25 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     t = F.shape[0]
     k = pattern.shape[0]
     h, w = D.shape
-    cap = t * k
+    # pass 1: the triangles facing the sensor (back faces and grazing ones: the view ray to the
+    # centroid against the normal); the row buffers are sized by them, not by all triangles
+    front = np.empty(t, np.int64)
+    n_front = 0
+    for f in range(t):
+        i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
+        e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
+        e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
+        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        dbl = math.sqrt(nx * nx + ny * ny + nz * nz)  # twice the area
+        if not dbl > 0.0:
+            continue
+        vx = (V[i0, 0] + V[i1, 0] + V[i2, 0]) * (1.0 / 3.0) - c[0]
+        vy = (V[i0, 1] + V[i1, 1] + V[i2, 1]) * (1.0 / 3.0) - c[1]
+        vz = (V[i0, 2] + V[i1, 2] + V[i2, 2]) * (1.0 / 3.0) - c[2]
+        if -(nx * vx + ny * vy + nz * vz) / max(dbl * math.sqrt(vx * vx + vy * vy + vz * vz), 1e-300) > min_cos:
+            front[n_front] = f
+            n_front += 1
+    cap = n_front * k
     face = np.empty(cap, np.int64)
     sample = np.empty(cap, np.int64)
     S = np.empty((cap, 3))
@@ -77,24 +96,18 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     r = np.empty(cap)
     hv = np.empty((cap, 3))
     per_image = sig_img.shape[0] > 0
+    bilinear = bilinear and h >= 2 and w >= 2  # a 1-pixel-wide image has no 2x2 neighbourhood
     g2 = gate * gate
     pix0 = 0.5 / k * fx * fy
     m = 0
     n_cand = 0
-    for f in range(t):
+    for jf in range(n_front):  # pass 2: their samples
+        f = front[jf]
         i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
         e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
         e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
         nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-        dbl = math.sqrt(nx * nx + ny * ny + nz * nz)  # twice the area
-        if not dbl > 0.0:
-            continue
-        # back faces and grazing ones: the view ray to the centroid against the normal
-        vx = (V[i0, 0] + V[i1, 0] + V[i2, 0]) * (1.0 / 3.0) - c[0]
-        vy = (V[i0, 1] + V[i1, 1] + V[i2, 1]) * (1.0 / 3.0) - c[1]
-        vz = (V[i0, 2] + V[i1, 2] + V[i2, 2]) * (1.0 / 3.0) - c[2]
-        if not -(nx * vx + ny * vy + nz * vz) / max(dbl * math.sqrt(vx * vx + vy * vy + vz * vz), 1e-300) > min_cos:
-            continue
+        dbl = math.sqrt(nx * nx + ny * ny + nz * nz)
         fnx, fny, fnz = nx / dbl, ny / dbl, nz / dbl
         fd0 = Nd[i0, 0] * fnx + Nd[i0, 1] * fny + Nd[i0, 2] * fnz
         fd1 = Nd[i1, 0] * fnx + Nd[i1, 1] * fny + Nd[i1, 2] * fnz

@@ -197,6 +197,8 @@ def _as_weights(Rinv, m: int):
         Ri = _as_stiffness(Rinv, "Rinv", m)
         if Ri.nnz and Ri.diagonal().min() < 0:
             raise InputError("Rinv: has negative diagonal entries")
+        if Ri.nnz == Ri.count_nonzero() == np.count_nonzero(Ri.diagonal()):  # diagonal: its weights
+            return Ri.diagonal()
         return Ri
     return _per_node(Rinv, m, "Rinv", allow_zero=True)
 
@@ -566,7 +568,7 @@ class InformationKalmanFilter:
             Kd.sort_indices()
             row = np.repeat(np.arange(self.n), np.diff(Kd.indptr))
             self._Kd_pos = np.flatnonzero(Kd.indices == row)
-            self._Kd, self._Kd_diag = Kd, self.K_s.diagonal().copy()
+            self._Kd, self._Kd_diag, self._Kd_nnz0 = Kd, self.K_s.diagonal().copy(), Kd.nnz
         return self._Kd
 
     def _prior_plus_diagonal(self, s, W=None) -> sp.csr_matrix:
@@ -599,7 +601,30 @@ class InformationKalmanFilter:
             HtRi = sp.csr_matrix((H.data * np.repeat(Ri, np.diff(H.indptr)), H.indices, H.indptr), shape=H.shape).T.tocsr()
         else:
             HtRi = (H.T @ Ri).tocsr()
-        return (HtRi @ H).tocsr(), HtRi
+        W = (HtRi @ H).tocsr()
+        if isinstance(Ri, np.ndarray) and self.information == "diagonal":
+            from .normal_equations import MAX_ROW
+
+            if H.nnz and np.diff(H.indptr).max() <= MAX_ROW:
+                self._widen_pattern(W)  # the next frame's rows on the same nodes accumulate in place
+        return W, HtRi
+
+    def _widen_pattern(self, W) -> None:
+        """Add ``W``'s structure to :meth:`_prior_pattern` as explicit zeros.
+
+        ``K_s`` may leave out couplings that rows make: a membrane's zero cotangent weights on a
+        regular grid, entries that cancel.  Widened once, later frames on those nodes take the
+        compiled path again.
+        """
+        Kd = self._prior_pattern().tocoo()
+        W = W.tocoo()
+        U = sp.csr_matrix((np.concatenate([Kd.data, np.zeros(W.nnz)]),
+                           (np.concatenate([Kd.row, W.row]), np.concatenate([Kd.col, W.col]))), shape=Kd.shape)
+        U.sum_duplicates()  # sorted, explicit zeros kept
+        if U.nnz > 2 * self._Kd_nnz0:  # rows coupling far more than the prior: keep the products
+            return
+        row = np.repeat(np.arange(self.n), np.diff(U.indptr))
+        self._Kd, self._Kd_pos = U, np.flatnonzero(U.indices == row)
 
     def _lumps(self, W) -> dict:
         """Row sums of ``|W|`` and the diagonal of ``W`` (:func:`_lump`), for a csr ``W`` or its pattern values."""

@@ -7,28 +7,33 @@ two sparse matrix products and a sparse sum per frame (transpose, ``H^T R^-1 H``
 3.8-5 ms on a 10k-node frame of 25k rows) by one pass over the rows (1.8-1.9 ms with a
 thin-plate prior), and the system matrix is ``K_s``'s pattern with new values.
 
-numba compiles the loop on first use and caches it beside this file (see
-:mod:`surfkf.association_kernel`).
+numba compiles the loop on first use and caches it (:func:`surfkf.jit.compiled`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from numba import njit
+
+from .errors import InputError
+from .jit import compiled
 
 __all__ = ["information_on_pattern"]
 
+#: Longest row of ``H`` accumulated in place (a triangle's row has 3 entries).
+MAX_ROW = 64
 
-@njit(cache=True, nogil=True)
+
+@compiled
 def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
     """``W``'s values on the pattern ``(Ap, Ai)`` (sorted rows), or an empty array if it misses an entry.
 
     Consecutive rows on the same nodes (the samples of one triangle) reuse the positions found
-    for the first: the searches, not the products, are the cost.
+    for the first: the searches, not the products, are the cost.  A row of more than
+    ``MAX_ROW`` entries is reported as a miss (the caller's sparse products handle it).
     """
     W = np.zeros(nnz)
-    cap = 8
+    cap = MAX_ROW
     pos = np.empty(cap * cap, np.int64)
     prev = np.full(cap, -1, np.int64)
     prev_c = -1
@@ -43,9 +48,7 @@ def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
                     break
         if not same:
             if c > cap:
-                cap = c
-                pos = np.empty(cap * cap, np.int64)
-                prev = np.empty(cap, np.int64)
+                return np.zeros(0)
             for p in range(c):
                 prev[p] = Hi[p0 + p]
                 lo, length = Ap[Hi[p0 + p]], Ap[Hi[p0 + p] + 1] - Ap[Hi[p0 + p]]
@@ -84,13 +87,28 @@ def information_on_pattern(H: sp.csr_matrix, rinv: np.ndarray, pattern: sp.csr_m
     (pattern.nnz,) float64 or None
         ``W.data`` on ``pattern``'s positions (``csr_matrix((W, pattern.indices,
         pattern.indptr))`` is ``H^T diag(rinv) H``), or ``None`` when ``W`` has an entry outside
-        the pattern.
+        the pattern (or a row of ``H`` has more than ``MAX_ROW`` entries).
+
+    Raises
+    ------
+    InputError
+        Not csr, mismatched shapes, column indices out of range, or unsorted ``pattern``.
     """
+    if not (sp.issparse(H) and H.format == "csr") or not (sp.issparse(pattern) and pattern.format == "csr"):
+        raise InputError(f"H and pattern: expected csr matrices, got {type(H).__name__} and {type(pattern).__name__}")
+    m, n = H.shape
+    if pattern.shape != (n, n):
+        raise InputError(f"pattern: expected shape ({n}, {n}) for H of shape {H.shape}, got {pattern.shape}")
+    rinv = np.ascontiguousarray(rinv, dtype=np.float64)
+    if rinv.shape != (m,):
+        raise InputError(f"rinv: expected shape ({m},) (one weight per row of H), got {rinv.shape}")
+    if H.nnz and (H.indices.min() < 0 or H.indices.max() >= n):  # the loop reads without bounds checks
+        raise InputError(f"H: column indices outside [0, {n})")
     if not pattern.has_sorted_indices:
-        raise ValueError("pattern: expected sorted column indices")
+        raise InputError("pattern: expected sorted column indices")
     if pattern.nnz == 0:
         return np.zeros(0) if H.nnz == 0 else None
     # index arrays as they are (int32 or int64: numba compiles one version for each)
-    W = _accumulate(H.indptr, H.indices, np.asarray(H.data, dtype=np.float64), np.asarray(rinv, dtype=np.float64),
+    W = _accumulate(H.indptr, H.indices, np.ascontiguousarray(H.data, dtype=np.float64), rinv,
                     pattern.indptr, pattern.indices, int(pattern.nnz))
     return W if W.size == pattern.nnz else None

@@ -305,7 +305,7 @@ def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> De
     """:func:`projective_association` on validated inputs (``sigma`` a float or an image).
 
     The loop is compiled (:func:`surfkf.association_kernel.associate_rows`), imported here so
-    that only depth fusion pays numba's import.
+    that work without depth images does not load it.
     """
     from .association_kernel import associate_rows
 

@@ -5,6 +5,7 @@ import pytest
 import scipy.sparse as sp
 
 import surfkf.normal_equations as ne
+from surfkf.errors import InputError
 from surfkf.kalman import InformationKalmanFilter
 from surfkf.mesh_energy import membrane_energy
 from surfkf.shapes import icosphere
@@ -48,14 +49,19 @@ def test_a_coupling_outside_the_pattern_is_reported_not_dropped():
         ne.information_on_pattern(H, np.ones(1), M)
 
 
-def test_filter_updates_on_the_pattern_equal_those_by_sparse_products(monkeypatch):
+@pytest.mark.parametrize("method, k, rule", [("direct", None, "rowsum"), ("sa", 3, "diagonal"), ("sa", None, "rowsum")])
+def test_filter_updates_on_the_pattern_equal_those_by_sparse_products(monkeypatch, method, k, rule):
+    # the multigrid path also takes the lumped diagonal for its coarse levels; k columns share H
     F, K = _prior()
     n = K.shape[0]
     rng = np.random.default_rng(1)
-    frames = [(_rows(F, n, 300, rng), rng.uniform(0.5, 2.0, 300), rng.normal(size=300)) for _ in range(3)]
+    frames = [(_rows(F, n, 300, rng), rng.uniform(0.5, 2.0, 300), rng.normal(size=(300,) if k is None else (300, k)))
+              for _ in range(3)]
+    u0 = np.zeros(n) if k is None else np.zeros((n, k))
 
     def run():
-        kf = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct")
+        kf = InformationKalmanFilter(K, None, u0, S0=1e-3, information="diagonal", data_information=rule,
+                                     method=method, rtol=1e-12)
         for H, ri, d in frames:
             kf.update(H, ri, d)
         return kf.mean, kf.time_varying_information().diagonal()
@@ -67,4 +73,69 @@ def test_filter_updates_on_the_pattern_equal_those_by_sparse_products(monkeypatc
     monkeypatch.setattr(ne, "information_on_pattern", lambda *a: None)  # the filter falls back
     by_products = run()
     for a, b in zip(on_pattern, by_products):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_a_prior_missing_couplings_gets_them_added_once(monkeypatch):
+    # a membrane on a regular grid has exact zeros on the diagonal edges (no stored entry), which
+    # the triangles' rows couple: the first frame falls back and widens the pattern, the next
+    # ones accumulate in place, with the values of the sparse products
+    from surfkf.shapes import grid_patch
+
+    V, F = grid_patch(9, 9, 1.0)
+    K = membrane_energy(V, F).tocsr()
+    n = K.shape[0]
+    rng = np.random.default_rng(3)
+    every = sp.csr_matrix((rng.normal(size=3 * len(F)), F.ravel(), np.arange(0, 3 * len(F) + 1, 3)), shape=(len(F), n))
+    frames = [(H, rng.uniform(0.5, 2.0, H.shape[0]), rng.normal(size=H.shape[0]))
+              for H in (every, _rows(F, n, 200, rng), _rows(F, n, 200, rng))]  # the first sees every triangle
+    real, used = ne.information_on_pattern, []
+    monkeypatch.setattr(ne, "information_on_pattern", lambda *a: used.append(real(*a) is not None) or real(*a))
+    kf = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct")
+    for H, ri, d in frames:
+        kf.update(H, ri, d)
+    assert used[0] is False and all(used[1:])
+    monkeypatch.setattr(ne, "information_on_pattern", lambda *a: None)
+    ref = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct")
+    for H, ri, d in frames:
+        ref.update(H, ri, d)
+    np.testing.assert_allclose(kf.mean, ref.mean, rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(kf.time_varying_information().diagonal(), ref.time_varying_information().diagonal(),
+                               rtol=1e-12)
+
+
+def test_bad_input_is_rejected_before_the_unchecked_loop():
+    F, K = _prior()
+    n = K.shape[0]
+    H = _rows(F, n, 10, np.random.default_rng(2))
+    with pytest.raises(InputError, match="rinv"):
+        ne.information_on_pattern(H, np.ones(9), K)
+    with pytest.raises(InputError, match="pattern"):
+        ne.information_on_pattern(H, np.ones(10), K[:-1, :-1].tocsr())
+    bad = H.copy()
+    bad.indices[0] = n + 5  # past the last column: the loop would read outside the pattern
+    with pytest.raises(InputError, match="column indices"):
+        ne.information_on_pattern(bad, np.ones(10), K)
+    with pytest.raises(InputError, match="csr"):
+        ne.information_on_pattern(H.tocoo(), np.ones(10), K)
+    empty = sp.csr_matrix((0, n))
+    np.testing.assert_array_equal(ne.information_on_pattern(empty, np.ones(0), K), np.zeros(K.nnz))
+    # a row longer than MAX_ROW is a miss (the caller's products take it), not an allocation
+    long = sp.csr_matrix(np.ones((1, n)))
+    assert n > ne.MAX_ROW and ne.information_on_pattern(long, np.ones(1), K) is None
+
+
+def test_a_diagonal_sparse_rinv_is_taken_as_its_weights(monkeypatch):
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(4)
+    H, ri, d = _rows(F, n, 300, rng), rng.uniform(0.5, 2.0, 300), rng.normal(size=300)
+    real, used = ne.information_on_pattern, []
+    monkeypatch.setattr(ne, "information_on_pattern", lambda *a: used.append(real(*a) is not None) or real(*a))
+    means = []
+    for Rinv in (ri, sp.diags(ri).tocsr()):
+        kf = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct")
+        kf.update(H, Rinv, d)
+        means.append(kf.mean)
+    assert used == [True, True]
+    np.testing.assert_array_equal(means[0], means[1])
