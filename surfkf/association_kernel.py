@@ -64,6 +64,8 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     sig, pixels, r : (m,) float64
     hv : (m, 3) float64
         ``H``'s values on the triangle's corners.
+    cols : (m, 3) int32
+        The corners (``H``'s column indices, in the index type scipy keeps for them).
     """
     t = F.shape[0]
     k = pattern.shape[0]
@@ -95,6 +97,7 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     pixels = np.empty(cap)
     r = np.empty(cap)
     hv = np.empty((cap, 3))
+    cols = np.empty((cap, 3), np.int32)
     per_image = sig_img.shape[0] > 0
     bilinear = bilinear and h >= 2 and w >= 2  # a 1-pixel-wide image has no 2x2 neighbourhood
     g2 = gate * gate
@@ -164,5 +167,6 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
             pixels[m] = pix0 * dbl * (fnx * (c[0] - sx) + fny * (c[1] - sy) + fnz * (c[2] - sz)) * inv * inv * inv
             r[m] = fnx * gx + fny * gy + fnz * gz
             hv[m, 0], hv[m, 1], hv[m, 2] = b0 * fd0, b1 * fd1, b2 * fd2
+            cols[m, 0], cols[m, 1], cols[m, 2] = i0, i1, i2
             m += 1
-    return n_cand, face[:m], sample[:m], S[:m], P[:m], sig[:m], pixels[:m], r[:m], hv[:m]
+    return n_cand, face[:m], sample[:m], S[:m], P[:m], sig[:m], pixels[:m], r[:m], hv[:m], cols[:m]

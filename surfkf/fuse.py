@@ -78,12 +78,13 @@ def _lumped_rows(H, rinv, rule: str) -> np.ndarray:
     """The filter's lumping rule (:func:`surfkf.kalman._lump`) of ``H^T diag(rinv) H`` without forming it.
 
     Row sums of ``|H|^T diag(rinv) |H|`` (equal to those of ``|W|`` when each row's entries share
-    a sign, as barycentric rows along outward normals do), or its diagonal.
+    a sign, as barycentric rows along outward normals do), or its diagonal.  Entry by entry:
+    the fuser's rows hold distinct columns (a triangle's corners), so no duplicates to sum.
     """
     if rule == "diagonal":
-        return np.asarray(H.multiply(H).T @ rinv).ravel()
-    Ha = abs(H)
-    return np.asarray(Ha.T @ (rinv * (Ha @ np.ones(H.shape[1])))).ravel()
+        return sp.csr_matrix((H.data**2, H.indices, H.indptr), shape=H.shape).T @ rinv
+    Ha = sp.csr_matrix((np.abs(H.data), H.indices, H.indptr), shape=H.shape)
+    return Ha.T @ (rinv * (Ha @ np.ones(H.shape[1])))
 
 
 def _frame(method):

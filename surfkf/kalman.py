@@ -173,7 +173,7 @@ def memory_model(K, mode="rest", *, rest_fraction=0.01):
 
 def _as_measurement_matrix(H, n: int) -> sp.csr_matrix:
     if sp.issparse(H):
-        H = sp.csr_matrix(H, dtype=np.float64, copy=True)
+        H = sp.csr_matrix(H, dtype=np.float64)  # the filter never edits H: no copy needed
     else:
         try:
             a = np.array(H, dtype=np.float64)
@@ -574,14 +574,17 @@ class InformationKalmanFilter:
     def _prior_plus_diagonal(self, s, W=None) -> sp.csr_matrix:
         """``K_s + diag(s) (+ W)``, ``W`` given by its values on :meth:`_prior_pattern`.
 
-        The index arrays are copies: the solver may edit its matrix (e.g. drop explicit zeros).
+        The index arrays are read-only views of the pattern's: an edit in place (e.g. dropping
+        explicit zeros) would corrupt every later frame's matrix, so it raises instead.
         """
         Kd = self._prior_pattern()
         data = Kd.data.copy()
         data[self._Kd_pos] = self._Kd_diag + s
         if W is not None:
             data += W
-        return sp.csr_matrix((data, Kd.indices.copy(), Kd.indptr.copy()), shape=Kd.shape)
+        indices, indptr = Kd.indices.view(), Kd.indptr.view()
+        indices.flags.writeable = indptr.flags.writeable = False
+        return sp.csr_matrix((data, indices, indptr), shape=Kd.shape)
 
     def _data_information(self, H, Ri):
         """``W = H^T R^-1 H`` (eq. 27) and ``g``'s operator ``H^T R^-1``.

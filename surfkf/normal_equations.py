@@ -28,32 +28,30 @@ MAX_ROW = 64
 def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
     """``W``'s values on the pattern ``(Ap, Ai)`` (sorted rows), or an empty array if it misses an entry.
 
-    Consecutive rows on the same nodes (the samples of one triangle) reuse the positions found
-    for the first: the searches, not the products, are the cost.  A row of more than
-    ``MAX_ROW`` entries is reported as a miss (the caller's sparse products handle it).
+    Consecutive rows on the same nodes (the samples of one triangle) are summed into one local
+    block, which finds its positions and is added to ``W`` once: the searches and the scattered
+    writes, not the products, are the cost.  A row of more than ``MAX_ROW`` entries is reported
+    as a miss (the caller's sparse products handle it).
     """
     W = np.zeros(nnz)
     cap = MAX_ROW
-    pos = np.empty(cap * cap, np.int64)
-    prev = np.full(cap, -1, np.int64)
-    prev_c = -1
-    for i in range(Hp.size - 1):
-        p0 = Hp[i]
-        c = Hp[i + 1] - p0
-        same = c == prev_c
+    block = np.zeros(cap * cap)
+    cols = np.full(cap, -1, np.int64)
+    c_run = 0  # entries per row of the current run (0: no run yet)
+    for i in range(Hp.size):
+        p0 = Hp[i] if i < Hp.size - 1 else 0
+        c = Hp[i + 1] - p0 if i < Hp.size - 1 else -1  # -1: past the last row, flush
+        same = c == c_run
         if same:
             for p in range(c):
-                if Hi[p0 + p] != prev[p]:
+                if Hi[p0 + p] != cols[p]:
                     same = False
                     break
         if not same:
-            if c > cap:
-                return np.zeros(0)
-            for p in range(c):
-                prev[p] = Hi[p0 + p]
-                lo, length = Ap[Hi[p0 + p]], Ap[Hi[p0 + p] + 1] - Ap[Hi[p0 + p]]
-                for q in range(c):
-                    b = Hi[p0 + q]
+            for p in range(c_run):  # flush the run: its block's positions, found once
+                lo, length = Ap[cols[p]], Ap[cols[p] + 1] - Ap[cols[p]]
+                for q in range(c_run):
+                    b = cols[q]
                     base, m = lo, length
                     while m > 1:  # branch-free lower bound: the row's length fixes the steps
                         half = m >> 1
@@ -61,12 +59,19 @@ def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
                         m -= half
                     if m < 1 or Ai[base] != b:
                         return np.zeros(0)
-                    pos[p * c + q] = base
-            prev_c = c
+                    W[base] += block[p * c_run + q]
+                    block[p * c_run + q] = 0.0
+            if c < 0:
+                break
+            if c > cap:
+                return np.zeros(0)
+            for p in range(c):
+                cols[p] = Hi[p0 + p]
+            c_run = c
         for p in range(c):
             va = Hx[p0 + p] * ri[i]
             for q in range(c):
-                W[pos[p * c + q]] += va * Hx[p0 + q]
+                block[p * c + q] += va * Hx[p0 + q]
     return W
 
 

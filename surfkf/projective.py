@@ -314,13 +314,19 @@ def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> De
         a.flags.writeable = False
         return a
 
+    n = V.shape[0]
+    if n >= 2**31:
+        raise InputError(f"V: {n} vertices is more than the association's 32-bit column indices hold")
     sig_img = ro(sigma) if np.ndim(sigma) else ro(np.zeros((0, 0)))
-    n_cand, face, sample, S, P, sig, pixels, r, hv = associate_rows(
+    n_cand, face, sample, S, P, sig, pixels, r, hv, cols = associate_rows(
         ro(V), ro(F, np.int64), ro(Nd), ro(D), float(K.fx), float(K.fy), float(K.cx), float(K.cy), ro(T[:3, :3]),
         ro(T[:3, 3]), sig_img, 1.0 if sig_img.size else float(sigma), float(gate), ro(pattern), bool(bilinear),
         float(min_cos))
     if (sig <= 0).any():
         raise InputError("sigma: the noise image must be positive wherever there is a return")
     m = face.size
-    H = sp.csr_matrix((hv.ravel(), F[face].ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, V.shape[0]))
+    # int32 indices where they fit: what scipy keeps anyway (no scan and copy inside csr_matrix)
+    idx = np.int32 if 3 * m < 2**31 else np.int64
+    H = sp.csr_matrix((hv.ravel(), cols.ravel().astype(idx, copy=False), np.arange(0, 3 * m + 1, 3, dtype=idx)),
+                      shape=(m, n))
     return DepthAssociation(Measurement(H, 1.0 / sig**2, r), face, pattern[sample], S, P, sig, pixels, int(n_cand))

@@ -117,8 +117,15 @@ class TriMesh:
 
     def with_vertices(self, V) -> "TriMesh":
         """A new mesh with the same faces and new vertex positions (topology caches shared)."""
-        mesh = TriMesh(V, self.F)
-        if "face_pairs" in self.__dict__ and mesh.n_vertices == self.n_vertices:
+        V = as_vertices(V)
+        if V.shape[0] != self.n_vertices:
+            return TriMesh(V, self.F)  # other vertices: the faces are checked against them
+        # the same vertex count: this mesh's faces (validated, read-only) hold for it as they are
+        mesh = TriMesh.__new__(TriMesh)
+        mesh.V = V
+        mesh.V.setflags(write=False)
+        mesh.F = self.F
+        if "face_pairs" in self.__dict__:
             mesh.__dict__["face_pairs"] = self.__dict__["face_pairs"]
         return mesh
 
