@@ -283,21 +283,34 @@ class Fuser:
         # A whisper of information on the template keeps K_s + S' definite on the prior's null
         # space (rigid motions in offset space) before data arrive.
         s0 = 1e-9 * info_density * self.template.vertex_areas
-        # The update solver's smoothed aggregation on the constants alone (MapSolver's default),
-        # not the prior's null space (B = N, or {1, x, y, z} on an open patch): the data
-        # information dominates the coarse scales of K_s + S', so one coarse unknown per
-        # aggregate needs the same accuracy at 3-5 instead of 3 CG iterations, with a third of
-        # the coarse unknowns; the first frame (the hierarchy's setup) takes half the time
-        # (0.36 against 0.80 s at 40k vertices), a steady one 0.9x (scripts/bench_fuse_speed.py;
-        # the same errors in scripts/bench_deforming.py and scripts/bench_objects.py).
         self.kf = InformationKalmanFilter(
             K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
-            order=prior_order(st.prior), rtol=st.rtol,
+            order=prior_order(st.prior), rtol=st.rtol, **self._near_null(),
         )
         # The hierarchy comes from a data-independent matrix (prior plus the typical data
         # information per vertex), so a resumed run rebuilds exactly the same one.
         self.kf.prepare_solver((K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr())
         self.noise_information = np.zeros(n)
+
+    def _near_null(self) -> dict:
+        """Near-null space of the update solver's smoothed aggregation.
+
+        A closed surface's offset field ``u_i = N_i . t`` (a translation) is what the thin plate
+        on positions leaves (nearly) free, so ``B = N``, rank-revealed; 3 coarse unknowns per
+        aggregate instead of 4 for ``{1, x, y, z}``: 8 % faster per depth frame at the same
+        accuracy (``scripts/bench_fuse_speed.py``).  An open patch keeps ``{1, x, y, z}``: a
+        nearly flat one has ``N`` ~ constant, and its free fields are the tilts ``x, y``.
+
+        Not the constants alone: with them a frame's loose solve (``FuseSettings.rtol``) lands
+        2-4x farther from the exact update (10k-vertex blob, RMS over the seen vertices 3.2-4.7
+        against 0.8-2.0 um after 1, 3 and 12 frames, 12-16 against 1-4 um where unseen),
+        although the first frame took half the time.
+        """
+        if prior_order(self.settings.prior) <= 1:
+            return {}  # a membrane: the constants (MapSolver's own choice), a third of the setup
+        if not self.template.is_closed:
+            return dict(coordinates=self.X0)
+        return dict(near_null_space=self.N)  # MapSolver takes its rank-revealed span
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -567,7 +580,8 @@ class Fuser:
         from .robust import ContaminatedGaussian, estimate_parameters
 
         rows_per_point = meas.m // len(s)
-        rn = np.linalg.norm(meas.r.reshape(len(s), rows_per_point), axis=1)
+        r = meas.r
+        rn = np.abs(r) if rows_per_point == 1 else np.linalg.norm(r.reshape(len(s), rows_per_point), axis=1)
         if self.settings.outliers == "auto":
             if params is None:
                 sub = slice(None, None, max(1, -(-rn.size // ROBUST_SAMPLE)))

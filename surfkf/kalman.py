@@ -300,6 +300,7 @@ class InformationKalmanFilter:
         n = self.K_s.shape[0]
         self.n = n
         self._Kd = None  # K_s with explicit diagonal, built on the first sparse update
+        self._Kd_fixed = False  # True once widening it was refused (see _widen_pattern)
         if dynamics is not None and not isinstance(dynamics, LagrangianDynamics):
             raise InputError(f"dynamics: expected LagrangianDynamics or None, got {type(dynamics).__name__}")
         if dynamics is not None and dynamics.n != n:
@@ -605,26 +606,31 @@ class InformationKalmanFilter:
         else:
             HtRi = (H.T @ Ri).tocsr()
         W = (HtRi @ H).tocsr()
-        if isinstance(Ri, np.ndarray) and self.information == "diagonal":
+        if isinstance(Ri, np.ndarray) and self.information == "diagonal" and not self._Kd_fixed:
             from .normal_equations import MAX_ROW
 
             if H.nnz and np.diff(H.indptr).max() <= MAX_ROW:
-                self._widen_pattern(W)  # the next frame's rows on the same nodes accumulate in place
+                self._widen_pattern(H)  # the next frame's rows on the same nodes accumulate in place
         return W, HtRi
 
-    def _widen_pattern(self, W) -> None:
-        """Add ``W``'s structure to :meth:`_prior_pattern` as explicit zeros.
+    def _widen_pattern(self, H) -> None:
+        """Add the couplings of ``H``'s rows to :meth:`_prior_pattern` as explicit zeros.
 
         ``K_s`` may leave out couplings that rows make: a membrane's zero cotangent weights on a
         regular grid, entries that cancel.  Widened once, later frames on those nodes take the
-        compiled path again.
+        compiled path again.  The couplings come from ``H``'s structure, not from ``H^T R^-1 H``'s
+        values (a product drops exact zeros, e.g. barycentric weights clipped to 0).  A pattern
+        that would more than double is not widened, for good (rows coupling far more than the
+        prior: the sparse products stay cheaper).
         """
+        S = sp.csr_matrix((np.ones(H.nnz), H.indices, H.indptr), shape=H.shape)
+        S = (S.T @ S).tocoo()  # positive products: no entry cancels
         Kd = self._prior_pattern().tocoo()
-        W = W.tocoo()
-        U = sp.csr_matrix((np.concatenate([Kd.data, np.zeros(W.nnz)]),
-                           (np.concatenate([Kd.row, W.row]), np.concatenate([Kd.col, W.col]))), shape=Kd.shape)
+        U = sp.csr_matrix((np.concatenate([Kd.data, np.zeros(S.nnz)]),
+                           (np.concatenate([Kd.row, S.row]), np.concatenate([Kd.col, S.col]))), shape=Kd.shape)
         U.sum_duplicates()  # sorted, explicit zeros kept
-        if U.nnz > 2 * self._Kd_nnz0:  # rows coupling far more than the prior: keep the products
+        if U.nnz > 2 * self._Kd_nnz0:
+            self._Kd_fixed = True
             return
         row = np.repeat(np.arange(self.n), np.diff(U.indptr))
         self._Kd, self._Kd_pos = U, np.flatnonzero(U.indices == row)

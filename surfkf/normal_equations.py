@@ -38,9 +38,10 @@ def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
     block = np.zeros(cap * cap)
     cols = np.full(cap, -1, np.int64)
     c_run = 0  # entries per row of the current run (0: no run yet)
+    last = Hp.size - 1
     for i in range(Hp.size):
-        p0 = Hp[i] if i < Hp.size - 1 else 0
-        c = Hp[i + 1] - p0 if i < Hp.size - 1 else -1  # -1: past the last row, flush
+        p0 = Hp[i] if i < last else 0
+        c = Hp[i + 1] - p0 if i < last else -1  # -1: past the last row, flush
         same = c == c_run
         if same:
             for p in range(c):
@@ -61,7 +62,7 @@ def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
                         return np.zeros(0)
                     W[base] += block[p * c_run + q]
                     block[p * c_run + q] = 0.0
-            if c < 0:
+            if i == last:
                 break
             if c > cap:
                 return np.zeros(0)
@@ -97,7 +98,8 @@ def information_on_pattern(H: sp.csr_matrix, rinv: np.ndarray, pattern: sp.csr_m
     Raises
     ------
     InputError
-        Not csr, mismatched shapes, column indices out of range, or unsorted ``pattern``.
+        Not csr, mismatched shapes, malformed row pointers, column indices out of range, or
+        unsorted ``pattern``.
     """
     if not (sp.issparse(H) and H.format == "csr") or not (sp.issparse(pattern) and pattern.format == "csr"):
         raise InputError(f"H and pattern: expected csr matrices, got {type(H).__name__} and {type(pattern).__name__}")
@@ -107,7 +109,11 @@ def information_on_pattern(H: sp.csr_matrix, rinv: np.ndarray, pattern: sp.csr_m
     rinv = np.ascontiguousarray(rinv, dtype=np.float64)
     if rinv.shape != (m,):
         raise InputError(f"rinv: expected shape ({m},) (one weight per row of H), got {rinv.shape}")
-    if H.nnz and (H.indices.min() < 0 or H.indices.max() >= n):  # the loop reads without bounds checks
+    # the loop reads without bounds checks: a well-formed H only
+    ip = H.indptr
+    if ip[0] != 0 or ip[-1] > H.indices.size or (m and np.diff(ip).min() < 0):
+        raise InputError("H: malformed csr row pointers (not non-decreasing from 0 within the stored entries)")
+    if H.nnz and (H.indices[: ip[-1]].min() < 0 or H.indices[: ip[-1]].max() >= n):
         raise InputError(f"H: column indices outside [0, {n})")
     if not pattern.has_sorted_indices:
         raise InputError("pattern: expected sorted column indices")

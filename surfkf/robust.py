@@ -92,8 +92,13 @@ def _log_phi(r2: np.ndarray, s: np.ndarray, dim: int) -> np.ndarray:
 
 
 def _inlier_posterior(a, b) -> np.ndarray:
-    """``1 / (1 + exp(b - a))`` from the log components ``a`` (inlier), ``b`` (outlier), without overflow."""
-    return np.exp(-np.logaddexp(0.0, b - a))
+    """``1 / (1 + exp(b - a))`` from the log components ``a`` (inlier), ``b`` (outlier).
+
+    One exponential: where ``exp`` overflows the posterior is 0 (its limit), and ``b - a = -inf``
+    (no outliers, ``epsilon = 0``) gives 1.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return 1.0 / (1.0 + np.exp(b - a))
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,7 +175,13 @@ class ContaminatedGaussian:
 
     def responsibilities(self, r) -> np.ndarray:
         """Inlier posterior ``w = P(inlier | r)`` (the E-step)."""
-        return _inlier_posterior(*self._log_components(self._r2(r)))
+        r2 = self._r2(r)
+        s1, s2 = self.sigma1, self.sigma2
+        # the outlier log-odds b - a in one pass (one logarithm of sigma2 / sigma1, not two)
+        with np.errstate(divide="ignore"):
+            odds = (-0.5 * r2 * (1.0 / (s2 * s2) - 1.0 / (s1 * s1)) - self.dim * np.log(s2 / s1)
+                    + (np.log(self.epsilon) - np.log1p(-self.epsilon)))
+        return _inlier_posterior(0.0, odds)
 
     def stiffness(self, r, responsibilities=None) -> np.ndarray:
         """EM / IRLS spring stiffness ``w / sigma1^2 + (1 - w) / sigma2^2``.

@@ -91,14 +91,12 @@ GEOMETRIC_MAX_COARSE = 1000
 DENSE_COARSE = 1500
 
 #: :class:`DiagonalGalerkin` is used when its map has at most this many entries per unknown
-#: (12 bytes each) and at most ``GALERKIN_MAX_ENTRIES`` in all: membranes (7-12 per unknown);
-#: the filter's aggregation on the constants (4.8 per unknown: ``surfkf.fuse``); a thin plate's
-#: map with its null space (96 per unknown on a 512^2 grid, 170 on a mesh with 4 near-null vectors:
-#: 1.2-2 KB per unknown) is computed on every update instead (:class:`ProductGalerkin`), which
-#: measured the same mean per-frame time on 10k- and 40k-vertex depth fusion within noise
-#: (median frames 1-4 ms slower at 10k and 8-27 ms at 40k, first frames 25-35 and 140-320 ms
-#: faster: no map to build).
-GALERKIN_MAX_PER_UNKNOWN = 32
+#: (12 bytes each) and at most ``GALERKIN_MAX_ENTRIES`` in all: membranes (7-12 per unknown) and
+#: thin plates on meshes (43 with 3 near-null vectors: 0.5 against 2.1 ms per 10k-vertex depth
+#: frame, 29 ms once to build).  A grid thin plate's map (96 per unknown on a 512^2 grid, 1.2 KB)
+#: or one with 4 near-null vectors (170) is computed on every update instead
+#: (:class:`ProductGalerkin`: no map to build or keep).
+GALERKIN_MAX_PER_UNKNOWN = 64
 GALERKIN_MAX_ENTRIES = 20_000_000
 
 #: :func:`_drop_empty_coarse_unknowns` removes interpolation columns whose entries are all at

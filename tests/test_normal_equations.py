@@ -86,7 +86,9 @@ def test_a_prior_missing_couplings_gets_them_added_once(monkeypatch):
     K = membrane_energy(V, F).tocsr()
     n = K.shape[0]
     rng = np.random.default_rng(3)
-    every = sp.csr_matrix((rng.normal(size=3 * len(F)), F.ravel(), np.arange(0, 3 * len(F) + 1, 3)), shape=(len(F), n))
+    vals = rng.normal(size=3 * len(F))
+    vals[::4] = 0.0  # stored zeros (clipped barycentric weights): a product drops their couplings
+    every = sp.csr_matrix((vals, F.ravel(), np.arange(0, 3 * len(F) + 1, 3)), shape=(len(F), n))
     frames = [(H, rng.uniform(0.5, 2.0, H.shape[0]), rng.normal(size=H.shape[0]))
               for H in (every, _rows(F, n, 200, rng), _rows(F, n, 200, rng))]  # the first sees every triangle
     real, used = ne.information_on_pattern, []
@@ -116,6 +118,10 @@ def test_bad_input_is_rejected_before_the_unchecked_loop():
     bad.indices[0] = n + 5  # past the last column: the loop would read outside the pattern
     with pytest.raises(InputError, match="column indices"):
         ne.information_on_pattern(bad, np.ones(10), K)
+    torn = H.copy()
+    torn.indptr[2] = torn.indptr[1] - 1  # a negative row length: would end the loop early
+    with pytest.raises(InputError, match="row pointers"):
+        ne.information_on_pattern(torn, np.ones(10), K)
     with pytest.raises(InputError, match="csr"):
         ne.information_on_pattern(H.tocoo(), np.ones(10), K)
     empty = sp.csr_matrix((0, n))
