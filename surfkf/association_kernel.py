@@ -30,6 +30,19 @@ from .jit import compiled
 
 
 @compiled
+def _doubled_normal(V, i0, i1, i2):
+    """``(e1 x e2, |e1 x e2|)`` of triangle ``(i0, i1, i2)``: its normal times twice its area.
+
+    Both passes call it: recomputing is cheaper than keeping it per triangle (measured: a
+    stored copy made the association 0.7-1.6 ms slower at 10k-40k vertices).
+    """
+    e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
+    e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
+    nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+    return nx, ny, nz, math.sqrt(nx * nx + ny * ny + nz * nz)
+
+
+@compiled
 def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, pattern, bilinear, min_cos):
     """Rows of :func:`surfkf.projective.projective_association` (inputs validated by the caller).
 
@@ -76,10 +89,7 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     n_front = 0
     for f in range(t):
         i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
-        e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
-        e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
-        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-        dbl = math.sqrt(nx * nx + ny * ny + nz * nz)  # twice the area
+        nx, ny, nz, dbl = _doubled_normal(V, i0, i1, i2)
         if not dbl > 0.0:
             continue
         vx = (V[i0, 0] + V[i1, 0] + V[i2, 0]) * (1.0 / 3.0) - c[0]
@@ -107,10 +117,7 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     for jf in range(n_front):  # pass 2: their samples
         f = front[jf]
         i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
-        e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
-        e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
-        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-        dbl = math.sqrt(nx * nx + ny * ny + nz * nz)
+        nx, ny, nz, dbl = _doubled_normal(V, i0, i1, i2)
         fnx, fny, fnz = nx / dbl, ny / dbl, nz / dbl
         fd0 = Nd[i0, 0] * fnx + Nd[i0, 1] * fny + Nd[i0, 2] * fnz
         fd1 = Nd[i1, 0] * fnx + Nd[i1, 1] * fny + Nd[i1, 2] * fnz

@@ -4,7 +4,7 @@ A frame's rows couple only the nodes of one element (a triangle's three corners)
 pattern lies inside that of the prior stiffness ``K_s`` (which couples each node with its
 element neighbours, or more).  Accumulating ``W`` straight into ``K_s``'s pattern replaces
 two sparse matrix products and a sparse sum per frame (transpose, ``H^T R^-1 H``, ``K + W``:
-3.8-5 ms on a 10k-node frame of 25k rows) by one pass over the rows (1.8-1.9 ms with a
+3.8-5 ms on a 10k-node frame of 25k rows) by one pass over the rows (1.5-1.9 ms with a
 thin-plate prior), and the system matrix is ``K_s``'s pattern with new values.
 
 numba compiles the loop on first use and caches it (:func:`surfkf.jit.compiled`).

@@ -98,12 +98,17 @@ class TriMesh:
     """
 
     def __init__(self, V, F):
-        self.V = as_vertices(V)
-        self.F = as_faces(F, self.V.shape[0])
-        if self.F.shape[0] == 0:
+        V = as_vertices(V)
+        F = as_faces(F, V.shape[0])
+        if F.shape[0] == 0:
             from .errors import InputError
 
             raise InputError("F: a surface needs at least one triangle")
+        self._set_arrays(V, F)
+
+    def _set_arrays(self, V: np.ndarray, F: np.ndarray) -> None:
+        """Hold validated ``V`` and ``F``, read-only (the one place a mesh's state is set)."""
+        self.V, self.F = V, F
         self.V.setflags(write=False)
         self.F.setflags(write=False)
 
@@ -122,9 +127,7 @@ class TriMesh:
             return TriMesh(V, self.F)  # other vertices: the faces are checked against them
         # the same vertex count: this mesh's faces (validated, read-only) hold for it as they are
         mesh = TriMesh.__new__(TriMesh)
-        mesh.V = V
-        mesh.V.setflags(write=False)
-        mesh.F = self.F
+        mesh._set_arrays(V, self.F)
         if "face_pairs" in self.__dict__:
             mesh.__dict__["face_pairs"] = self.__dict__["face_pairs"]
         return mesh
