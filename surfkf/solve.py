@@ -260,32 +260,23 @@ class DiagonalGalerkin:
         Z = _sorted_csr((abs(PtCP) + abs(P.T) @ abs(P)).tocsr())
         Z.data[:] = 0.0
         self.pattern = Z
-        # position of entry (a, b) in Z's data: a matrix on Z's pattern holding 1 + position,
-        # read by fancy indexing (a binary search per row in compiled code)
-        where = sp.csr_matrix((np.arange(1, Z.nnz + 1, dtype=np.float64), Z.indices, Z.indptr), shape=Z.shape)
+        from .galerkin_kernel import pair_positions, pattern_positions
 
-        def positions(a, b):
-            return np.asarray(where[a, b]).ravel().astype(np.int64) - 1
-
-        # C's coarse data placed in Z's pattern (PtCP is canonical: no duplicates)
+        # C's coarse data placed in Z's pattern (PtCP is canonical: no duplicates; a stored
+        # zero the sum above dropped has no position and nothing to place)
+        at = pattern_positions(PtCP.indptr, PtCP.indices, Z.indptr, Z.indices)
+        if np.any(PtCP.data[at < 0]):
+            raise RuntimeError("DiagonalGalerkin: P^T C P has entries outside its own pattern")
         self.c_data = np.zeros(Z.nnz)
-        self.c_data[positions(np.repeat(np.arange(nc), np.diff(PtCP.indptr)), PtCP.indices)] = PtCP.data
+        self.c_data[at[at >= 0]] = PtCP.data[at >= 0]
         # T^T: row i holds, for every pair (a, b) of fine row i's nonzeros, p_ia p_ib at the
-        # position of (a, b) in Z.  Rows are grouped by their nonzero count c, so each group's
-        # pairs are one (rows, c, c) broadcast; T^T is assembled in CSR directly (no sort).
-        cnt = np.diff(P.indptr).astype(np.int64)
-        pos = np.empty(int(np.sum(cnt * cnt)), dtype=np.int64)
-        val = np.empty(pos.size)
-        start = np.cumsum(cnt * cnt) - cnt * cnt
-        for c in np.unique(cnt[cnt > 0]):
-            rows = np.flatnonzero(cnt == c)
-            at = P.indptr[rows][:, None] + np.arange(c)  # (r, c) positions in P
-            ka = np.broadcast_to(P.indices[at][:, :, None], (rows.size, c, c)).ravel()
-            kb = np.broadcast_to(P.indices[at][:, None, :], (rows.size, c, c)).ravel()
-            out = (start[rows][:, None] + np.arange(c * c)).ravel()
-            pos[out] = positions(ka, kb)
-            val[out] = (P.data[at][:, :, None] * P.data[at][:, None, :]).ravel()
-        indptr = np.concatenate([[0], np.cumsum(cnt * cnt)])
+        # position of (a, b) in Z (one compiled pass, surfkf.galerkin_kernel)
+        if Z.nnz >= 2**31 or self.size(P) >= 2**31:
+            raise InputError(f"DiagonalGalerkin: the map would hold {self.size(P)} entries; use ProductGalerkin")
+        indptr, pos, val = pair_positions(P.indptr, P.indices, P.data, Z.indptr, Z.indices)
+        indptr = indptr.astype(np.int32)
+        if pos.size and pos.min() < 0:  # P holds no stored zeros: every pair is in P^T P
+            raise RuntimeError("DiagonalGalerkin: a pair of P's nonzeros is missing from P^T P")
         self._Tt = sp.csr_matrix((val, pos, indptr), shape=(n, Z.nnz))
 
     @staticmethod
@@ -705,15 +696,18 @@ class MapSolver:
         elif self.method == "rs":
             self.ml = pyamg.ruge_stuben_solver(self.A, max_coarse=500, keep=False, coarse_solver=COARSE_SOLVER)
         else:
-            self.ml = pyamg.smoothed_aggregation_solver(
-                self.A,
-                B=self._B,
-                # copies: pyamg extends the strength list (and may edit the dicts) in place
-                smooth=copy.deepcopy(SA_SMOOTH),
-                strength=copy.deepcopy(list(SA_STRENGTH)),
-                max_coarse=SA_MAX_COARSE,
-                coarse_solver=COARSE_SOLVER,
-            )
+            from .block_pinv import pyamg_block_pinv
+
+            with pyamg_block_pinv():  # the energy smoothing's block inverses compiled (a quarter of the setup)
+                self.ml = pyamg.smoothed_aggregation_solver(
+                    self.A,
+                    B=self._B,
+                    # copies: pyamg extends the strength list (and may edit the dicts) in place
+                    smooth=copy.deepcopy(SA_SMOOTH),
+                    strength=copy.deepcopy(list(SA_STRENGTH)),
+                    max_coarse=SA_MAX_COARSE,
+                    coarse_solver=COARSE_SOLVER,
+                )
             _drop_empty_coarse_unknowns(self.ml)
         self._finish_hierarchy()
 

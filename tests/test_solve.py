@@ -426,3 +426,19 @@ def test_auto_solves_directly_up_to_its_threshold_and_the_filter_sets_a_lower_on
         kf = InformationKalmanFilter(K, None, np.zeros(A.shape[0]), 1.0, information="diagonal", **options)
         info = kf.update(H, 1.0, d)
         assert info.method == method
+
+
+def test_diagonal_galerkin_takes_unsorted_rows_of_p():
+    rng = np.random.default_rng(6)
+    C = sp.random(40, 40, density=0.15, random_state=3)
+    C = (C @ C.T + sp.identity(40)).tocsr()
+    P = sp.random(40, 9, density=0.35, random_state=4).tocsr()
+    P.sort_indices()
+    # the same matrix with every row's entries reversed (unsorted csr)
+    order = np.concatenate([np.arange(P.indptr[i], P.indptr[i + 1])[::-1] for i in range(40)])
+    Pu = sp.csr_matrix((P.data[order], P.indices[order], P.indptr), shape=P.shape)
+    assert not Pu.has_sorted_indices
+    x = rng.uniform(0, 2, 40)
+    ref = (P.T @ (C + sp.diags(x)) @ P).toarray()
+    for G in (DiagonalGalerkin(C, Pu), DiagonalGalerkin(C.tocoo(), P)):
+        assert np.abs(G(x).toarray() - ref).max() <= 1e-12 * np.abs(ref).max()
