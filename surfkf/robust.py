@@ -358,20 +358,28 @@ def estimate_parameters(
         s2_fixed = None
     upper = float(r.max()) if extent is None else as_positive(extent, "extent")
 
-    def s2_bounds(s1):
-        lo = max(SIGMA2_MIN_FACTOR * float(np.median(s1)), 2.0 * float(np.max(s1)))
+    # s1 = scale * base with scale > 0: its median and maximum follow from base's
+    base_median, base_max = float(np.median(base)), float(np.max(base))
+
+    def s2_bounds(scale):
+        lo = max(SIGMA2_MIN_FACTOR * scale * base_median, 2.0 * scale * base_max)
         return lo, max(lo, upper)
 
     s1 = scale * base
     if s2_fixed is None:
-        lo2, hi2 = s2_bounds(s1)
+        lo2, hi2 = s2_bounds(scale)
         s2 = float(np.clip(np.sqrt(np.mean(r * r) / dim), lo2, hi2))
     else:
         s2 = s2_fixed
     r2 = r * r
-    model = ContaminatedGaussian(s1, s2, eps, dim)
+    model = ContaminatedGaussian(s1, s2, eps, dim)  # validates sigma2 > sigma1 once; EM keeps it
+
+    def log_components(s1, s2, eps):  # ContaminatedGaussian._log_components without a model per step
+        with np.errstate(divide="ignore"):
+            return _log_phi(r2, s1, dim) + np.log1p(-eps), _log_phi(r2, s2, dim) + np.log(eps)
+
     # the two log components serve the log-likelihood of this model and the E-step of the next
-    a, b = model._log_components(r2)
+    a, b = log_components(s1, s2, eps)
     ll = [float(np.logaddexp(a, b).sum())]
     converged = False
     it = 0
@@ -384,14 +392,15 @@ def estimate_parameters(
             eps = float(np.clip(1.0 - sw / m, elo, ehi))
         s1 = scale * base
         if s2_fixed is None and m - sw > 0:
-            lo2, hi2 = s2_bounds(s1)
+            lo2, hi2 = s2_bounds(scale)
             s2 = float(np.clip(np.sqrt(np.sum((1.0 - w) * r2) / (dim * (m - sw))), lo2, hi2))
-        model = ContaminatedGaussian(s1, s2, eps, dim)
-        a, b = model._log_components(r2)
+        a, b = log_components(s1, s2, eps)
         ll.append(float(np.logaddexp(a, b).sum()))
         if ll[-1] - ll[-2] < tol * m:
             converged = True
             break
+    if it:
+        model = ContaminatedGaussian(s1, s2, eps, dim)
     return ParameterEstimate(model, scale, ll, it, converged)
 
 
