@@ -254,7 +254,7 @@ class DiagonalGalerkin:
         P = sp.csr_matrix(P, copy=True)
         P.eliminate_zeros()  # a stored zero would index a pattern entry that P^T P does not have
         P.sort_indices()
-        n, nc = P.shape
+        n = P.shape[0]
         PtCP = _sorted_csr((P.T @ _as_square_csr(C, "C") @ P).tocsr())
         # pattern: union of P^T C P and P^T P (entries fed by the diagonal alone)
         Z = _sorted_csr((abs(PtCP) + abs(P.T) @ abs(P)).tocsr())
@@ -271,8 +271,9 @@ class DiagonalGalerkin:
         self.c_data[at[at >= 0]] = PtCP.data[at >= 0]
         # T^T: row i holds, for every pair (a, b) of fine row i's nonzeros, p_ia p_ib at the
         # position of (a, b) in Z (one compiled pass, surfkf.galerkin_kernel)
-        if Z.nnz >= 2**31 or self.size(P) >= 2**31:
-            raise InputError(f"DiagonalGalerkin: the map would hold {self.size(P)} entries; use ProductGalerkin")
+        size = self.size(P)
+        if Z.nnz >= 2**31 or size >= 2**31:  # int32 indices
+            raise InputError(f"DiagonalGalerkin: the map would hold {size} entries; use ProductGalerkin")
         indptr, pos, val = pair_positions(P.indptr, P.indices, P.data, Z.indptr, Z.indices)
         indptr = indptr.astype(np.int32)
         if pos.size and pos.min() < 0:  # P holds no stored zeros: every pair is in P^T P
