@@ -1,10 +1,11 @@
-"""Pseudo-inverses of many small symmetric positive semi-definite blocks, for pyamg's setup.
+"""Pseudo-inverses of many small square blocks, for pyamg's smoothed-aggregation setup.
 
 Energy-minimizing prolongation smoothing (pyamg's ``energy_prolongation_smoother``, the
 smoothed aggregation :class:`surfkf.solve.MapSolver` builds for thin plates) needs
 ``(B_i^T B_i)^+`` for every fine node ``i`` (``B_i``: the near-null space restricted to the
 node's sparsity pattern).  pyamg inverts those ``k x k`` blocks in a Python loop of LAPACK
-calls, one per node: 30 ms of a 10k-vertex filter's 120 ms first frame, 120 of 480 ms at 40k.
+calls, one per node: 31 of the 134 ms of a 10k-vertex filter's first frame, 119 of 482 ms at
+40k (profiled).
 
 :func:`block_pinv` gives the same pseudo-inverses in one compiled pass: a Cholesky inverse for
 every symmetric block whose condition number is certainly below ``1 / tol`` (``trace(A)

@@ -29,13 +29,6 @@ def _lower_bound(Zi, lo, hi, b):
 
 
 @compiled
-def _find(Zp, Zi, a, b):
-    """Position of entry ``(a, b)`` in the sorted csr pattern ``(Zp, Zi)``, or -1."""
-    at = _lower_bound(Zi, Zp[a], Zp[a + 1], b)
-    return at if at < Zp[a + 1] and Zi[at] == b else -1
-
-
-@compiled
 def pair_positions(Pp, Pi, Px, Zp, Zi):
     """``T^T`` of :class:`surfkf.solve.DiagonalGalerkin` in csr: ``(indptr, positions, values)``.
 
@@ -68,9 +61,11 @@ def pair_positions(Pp, Pi, Px, Zp, Zi):
 
 @compiled
 def pattern_positions(Ap, Ai, Zp, Zi):
-    """Position in ``Z`` of every entry of the csr pattern ``(Ap, Ai)`` (-1 where ``Z`` lacks it)."""
+    """Position in ``Z`` of every entry of the sorted csr pattern ``(Ap, Ai)`` (-1 where ``Z`` lacks it)."""
     pos = np.empty(Ai.size, np.int64)
     for a in range(Ap.size - 1):
-        for s in range(Ap[a], Ap[a + 1]):
-            pos[s] = _find(Zp, Zi, a, Ai[s])
+        lo, end = Zp[a], Zp[a + 1]
+        for s in range(Ap[a], Ap[a + 1]):  # sorted: each entry lies right of the previous one
+            lo = _lower_bound(Zi, lo, end, Ai[s])
+            pos[s] = lo if lo < end and Zi[lo] == Ai[s] else -1
     return pos
