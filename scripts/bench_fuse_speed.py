@@ -17,7 +17,9 @@ The template is the one ``surfkf fuse`` starts from with its defaults
 (:func:`surfkf.fuse_template.fuse_template` on the first frames: the implicit level-set
 template, low-pass filtered; ``--template sphere3``: a sphere fitted to the first three frames,
 this benchmark's template before); building it is not timed (TSDF's volume allocation is not
-either).  Accuracy: :func:`surfkf.metrics.compare_meshes`
+either), nor is the ``Fuser`` construction (the prior and the solver's multigrid hierarchy,
+both functions of the template), which the notes report beside the per-frame time, with the
+per-frame time it would give if spread over the frames.  Accuracy: :func:`surfkf.metrics.compare_meshes`
 against the ground truth (chamfer = mean of accuracy and completeness, F-score at 1 mm).
 Per-frame seconds are wall-clock means over the frames of the better of two runs for every
 method (the first run warms up: open3d's allocations; surfkf's compiled kernels, loaded from
@@ -78,7 +80,9 @@ def run_fuser(template, seq, sigma: float, mode: str, settings, depth_options):
     from surfkf.fuse import Fuser
     from surfkf.simulate import backproject_depth
 
+    t0 = time.perf_counter()
     fu = Fuser(template, settings)
+    setup = time.perf_counter() - t0
     seconds, lin = [], []
     for fr in seq.frames:
         K = fr.camera.intrinsics
@@ -90,7 +94,7 @@ def run_fuser(template, seq, sigma: float, mode: str, settings, depth_options):
             st = fu.step_depth(fr.scan.depth, K, fr.camera.pose, sigma, fr.time, **depth_options)
         seconds.append(time.perf_counter() - t0)
         lin.append(st.linearizations)
-    return fu.vertices(), np.array(seconds), np.array(lin)
+    return fu.vertices(), np.array(seconds), np.array(lin), setup
 
 
 def score(Vr, Fr, V, F, n_samples):
@@ -148,12 +152,14 @@ def main(argv=None) -> int:
                 continue
             # best of two runs, as TSDF: the first one loads the compiled kernels (numba) and warms scipy
             runs = [run_fuser(tm, seq, args.sigma, mode, settings, depth_options) for _ in range(2)]
-            Vr, sec, lin = min(runs, key=lambda run: run[1].sum())
+            Vr, sec, lin, setup = min(runs, key=lambda run: run[1].sum())
             ch, f1 = score(Vr, tm.F, V, F, n_samples)
+            with_setup = (setup + sec.sum()) / views
             rows.append((mode, tm.n_vertices, f"edge {voxel * 1e3:.2f} mm", sec.mean(), sec.mean() / t_tsdf, ch, f1,
                          f"median frame {np.median(sec):.3f} s = {np.median(sec) / t_tsdf:.2f}x TSDF, first frame "
                          f"(builds the filter) {sec[0]:.3f} s ({runs[0][1][0]:.3f} s in the first run), "
-                         f"{lin.mean():.2f} lin/frame"))
+                         f"{lin.mean():.2f} lin/frame; Fuser setup (prior, multigrid hierarchy; not in s / frame) "
+                         f"{setup:.3f} s, with it {with_setup:.3f} s / frame = {with_setup / t_tsdf:.2f}x TSDF"))
     print(f"\nblob(6), {views} views 640x480, sigma {args.sigma * 1e3:g} mm, {args.outliers:.0%} outliers; "
           f"settings {kw or 'defaults'}; step_depth {depth_options}\n")
     print("| method | vertices | spacing | s / frame | x TSDF | chamfer (mm) | F@1mm | notes |")

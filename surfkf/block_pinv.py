@@ -16,12 +16,12 @@ so, e.g. zero blocks; unsymmetric ones).  :func:`pyamg_block_pinv` lends it to p
 from __future__ import annotations
 
 import contextlib
-import threading
 
 import numpy as np
 
 from .errors import InputError
 from .jit import compiled
+from .pyamg_lend import lend, original
 
 __all__ = ["block_pinv", "pyamg_block_pinv"]
 
@@ -117,31 +117,22 @@ def block_pinv(a, tol: float) -> None:
         a[rest] = np.linalg.pinv(a[rest], rcond=tol)
 
 
-_LOCK = threading.Lock()
-
-
 @contextlib.contextmanager
 def pyamg_block_pinv():
     """Within the block, pyamg's ``pyamg.util.linalg.pinv_array`` is :func:`block_pinv`.
 
     pyamg offers no hook for the block inverses of its energy smoothing, so the function is
-    swapped for the duration of one setup and restored after; a lock keeps concurrent setups
-    from restoring each other's swap.  Blocks pyamg passes that are not real float64 go to its
-    own routine.
+    lent to it for one setup (:func:`surfkf.pyamg_lend.lend`).  Blocks pyamg passes that are not
+    real float64 go to its own routine.
     """
     import pyamg.util.linalg as pyamg_linalg
 
     def pinv_array(a, tol=None):  # pyamg's contract: a (n, k, k) inverted in place, returns None
         if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 3 and a.shape[1] == a.shape[2]
                 and a.shape[1] > 1 and a.flags.c_contiguous and a.flags.writeable):  # 1 x 1: pyamg's is vectorized
-            return original(a, tol)
+            return original(pyamg_linalg, "pinv_array")(a, tol)
         block_pinv(a, pyamg_linalg.set_tol(a.dtype) if tol is None else tol)
         return None
 
-    with _LOCK:
-        original = pyamg_linalg.pinv_array
-        pyamg_linalg.pinv_array = pinv_array
-        try:
-            yield
-        finally:
-            pyamg_linalg.pinv_array = original
+    with lend(pyamg_linalg, "pinv_array", pinv_array):
+        yield

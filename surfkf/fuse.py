@@ -37,7 +37,7 @@ import scipy.sparse as sp
 
 from .dynamics import LagrangianDynamics, relaxation_damping
 from .errors import InputError
-from .kalman import InformationKalmanFilter, memory_model
+from .kalman import InformationKalmanFilter, memory_model, update_solver
 from .measurements import point_to_plane_terms, spring_terms
 from .projective import MIN_COS, SAMPLES_PER_FACE
 from .prior import prior_order, prior_stiffness, smoothness_weight
@@ -223,6 +223,13 @@ class FrameStats:
 class Fuser:
     """Precompute-then-step fusion of a scan sequence on a fixed template.
 
+    The constructor precomputes what depends on the template and the settings only: the prior
+    stiffness and the update solver's multigrid hierarchy.  The prior's weight is proportional
+    to the first frame's information density, and smoothed aggregation is invariant to a
+    scale of its matrix, so the hierarchy is built here for unit density and scaled when the
+    first frame fixes it (:meth:`surfkf.solve.MapSolver.scaled`): no frame pays for a multigrid
+    setup (measured in ``docs/kalman.md``).
+
     Parameters
     ----------
     template : TriMesh
@@ -257,6 +264,13 @@ class Fuser:
         self.frames_done = 0
         self._rng = as_rng(self.settings.seed)
         self._threads = None
+        st = self.settings
+        self._solver_options = dict(order=prior_order(st.prior), rtol=st.rtol, **self._near_null())
+        # The prior at unit information density, its split between prior and dynamics and the
+        # update solver's hierarchy: all scale with the density the first frame sets (_build).
+        self._K1 = (smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr()
+        self._K_s1, self._K_F1 = memory_model(self._K1, st.memory)
+        self._unit_solver = update_solver(self._prepare_matrix(self._K_s1, 1.0), self._K_s1, **self._solver_options)
         if info_density is not None:
             self._build(as_positive(info_density, "info_density"))
 
@@ -269,8 +283,7 @@ class Fuser:
         self.process_noise = q
         n = self.template.n_vertices
         self.lam = smoothness_weight(info_density, self.smoothing, st.prior)
-        K = (self.lam * self._K_unit).tocsr()
-        K_s, K_F = memory_model(K, st.memory)
+        K, K_s, K_F = (info_density * M for M in (self._K1, self._K_s1, self._K_F1))  # lam K_unit, its split
         if st.memory == "sticky":
             damping = 1.0  # K_F = 0: a random walk; the damping value is irrelevant
         else:
@@ -283,14 +296,15 @@ class Fuser:
         # A whisper of information on the template keeps K_s + S' definite on the prior's null
         # space (rigid motions in offset space) before data arrive.
         s0 = 1e-9 * info_density * self.template.vertex_areas
-        self.kf = InformationKalmanFilter(
-            K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
-            order=prior_order(st.prior), rtol=st.rtol, **self._near_null(),
-        )
-        # The hierarchy comes from a data-independent matrix (prior plus the typical data
-        # information per vertex), so a resumed run rebuilds exactly the same one.
-        self.kf.prepare_solver((K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr())
+        self.kf = InformationKalmanFilter(K_s, dyn, np.zeros(n), S0=s0, information="diagonal", **self._solver_options)
+        # The hierarchy of a data-independent matrix (prior plus the typical data information
+        # per vertex, _prepare_matrix), built at unit density: a resumed run takes the same one.
+        self.kf.prepare_solver(solver=self._unit_solver.scaled(info_density))
         self.noise_information = np.zeros(n)
+
+    def _prepare_matrix(self, K_s, info_density: float) -> sp.csr_matrix:
+        """What the update solver's hierarchy is built on: ``K_s`` plus the typical data diagonal."""
+        return (K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr()
 
     def _near_null(self) -> dict:
         """Near-null space of the update solver's smoothed aggregation.
@@ -459,12 +473,14 @@ class Fuser:
         def associate(mesh):  # surfkf.projective.projective_association, inputs validated above
             return _associate(mesh.V, mesh.F, self.N, D, intrinsics, T, sigma, g, pattern, bool(bilinear), MIN_COS)
 
+        first = []  # the template's association, which the first linearization repeats (u = 0)
         if self.kf is None and n_returns:
             a = associate(self.template)
             if a.m:
                 # the returns' information over the triangles they were associated with
                 area = self.template.face_areas[np.unique(a.face)].sum()
                 self._build(float(n_returns * np.mean(1.0 / a.sigma**2) / area), float(np.median(a.sigma)))
+                first.append(a)
         if not self._advance(t) or n_returns == 0:
             return self._finish(stats, t0)
 
@@ -474,7 +490,8 @@ class Fuser:
         beta = BILINEAR_NOISE if bilinear else 1.0
 
         def linearize(mesh):
-            a = associate(mesh)
+            a = first.pop() if first and np.array_equal(mesh.V, self.template.V) else associate(mesh)
+            first.clear()
             stats.points_used = a.m
             return a.measurement, a.sigma, a.pixels, np.maximum(1.0, beta * a.pixels)
 

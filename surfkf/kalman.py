@@ -74,7 +74,7 @@ from .errors import InputError
 from .solve import MapSolver
 from .validate import as_positive
 
-__all__ = ["UpdateInfo", "InformationKalmanFilter", "memory_model"]
+__all__ = ["UpdateInfo", "InformationKalmanFilter", "memory_model", "update_solver"]
 
 #: ``information='dense'`` refuses states larger than this (an N x N float64 array each).
 DENSE_LIMIT = 6000
@@ -169,6 +169,16 @@ def memory_model(K, mode="rest", *, rest_fraction=0.01):
         raise InputError(f"mode: expected 'rest', 'sticky' or a float in [0, 1], got {type(mode).__name__}")
     a = max(alpha, eps)
     return (a * K).tocsr(), ((1.0 - a) * K).tocsr()
+
+
+def update_solver(A, K_s, **solver_options) -> MapSolver:
+    """The solver of the filter's update systems ``K_s + S' + H^T R^-1 H`` (eq. 29), built on ``A``.
+
+    :class:`~surfkf.solve.MapSolver` with ``fixed=K_s`` (the coarse operators from ``K_s`` plus
+    a lumped diagonal) and multigrid from :data:`UPDATE_DIRECT_THRESHOLD` unknowns;
+    ``solver_options`` go to it (they override that threshold).
+    """
+    return MapSolver(A, fixed=K_s, **{"direct_threshold": UPDATE_DIRECT_THRESHOLD, **solver_options})
 
 
 def _as_measurement_matrix(H, n: int) -> sp.csr_matrix:
@@ -348,7 +358,7 @@ class InformationKalmanFilter:
             self._Sd[self._pos, self._pos] = S0m.toarray()
             if order == 2:
                 self._Sd[:n, :n] = np.diag(_per_node(velocity_information, n, "velocity_information", allow_zero=False))
-        self._solver_options = {"direct_threshold": UPDATE_DIRECT_THRESHOLD, **solver_options}
+        self._solver_options = solver_options
         self._solver: MapSolver | None = None
 
     # -- state ------------------------------------------------------------------------------
@@ -394,15 +404,33 @@ class InformationKalmanFilter:
             return sp.csr_matrix(self._Ks_dense + self._Sd)
         return (self.K_s + self.time_varying_information()).tocsr()
 
-    def prepare_solver(self, A) -> None:
+    def prepare_solver(self, A=None, *, solver=None) -> None:
         """Build the update solver's multigrid hierarchy on ``A`` now (instead of on the first frame).
 
         Every later :meth:`update` reuses its interpolation (:meth:`MapSolver.update`).  Building it
         on a data-independent matrix (e.g. ``K_s`` plus a typical data diagonal) makes the solves a
         deterministic function of the filter state, so a run resumed from a checkpoint repeats an
         uninterrupted one bit for bit.
+
+        Parameters
+        ----------
+        A : (n, n) sparse SPD, optional
+            The matrix to build the hierarchy on.
+        solver : MapSolver, optional
+            Instead of ``A``: a solver built beforehand (:func:`update_solver`) for a matrix of
+            this filter's form, with ``K_s`` as its fixed part (e.g. :meth:`MapSolver.scaled` of
+            one built for the prior at unit weight before the data fixed the weight).
         """
-        self._solver = MapSolver(A, fixed=self.K_s, **self._solver_options)
+        if (A is None) == (solver is None):
+            raise InputError("prepare_solver: expected one of A and solver")
+        if solver is None:
+            self._solver = update_solver(A, self.K_s, **self._solver_options)
+            return
+        if not isinstance(solver, MapSolver):
+            raise InputError(f"solver: expected a MapSolver, got {type(solver).__name__}")
+        if solver.A.shape != (self.n, self.n):
+            raise InputError(f"solver: expected one for {self.n} unknowns, got shape {solver.A.shape}")
+        self._solver = solver
 
     def snapshot(self) -> dict:
         """The filter's time-varying state as a dict of plain numpy arrays (copies).
@@ -585,7 +613,9 @@ class InformationKalmanFilter:
             data += W
         indices, indptr = Kd.indices.view(), Kd.indptr.view()
         indices.flags.writeable = indptr.flags.writeable = False
-        return sp.csr_matrix((data, indices, indptr), shape=Kd.shape)
+        A = sp.csr_matrix((data, indices, indptr), shape=Kd.shape)
+        A.has_sorted_indices = True  # the pattern's (scipy would scan for it)
+        return A
 
     def _data_information(self, H, Ri):
         """``W = H^T R^-1 H`` (eq. 27) and ``g``'s operator ``H^T R^-1``.
@@ -693,7 +723,7 @@ class InformationKalmanFilter:
             else:
                 A = (self.K_s + self._Sp + W).tocsr()
             if self._solver is None:
-                self._solver = MapSolver(A, fixed=self.K_s, **self._solver_options)
+                self._solver = update_solver(A, self.K_s, **self._solver_options)
             else:
                 # same unknowns every frame: keep the hierarchy; its coarse levels see the
                 # time-varying part lumped to a diagonal (S' is one already)

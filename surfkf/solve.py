@@ -138,7 +138,10 @@ def _as_square_csr(A, name="A") -> sp.csr_matrix:
         raise InputError(f"{name}: expected a scipy.sparse matrix, got {type(A).__name__}")
     if A.shape[0] != A.shape[1]:
         raise InputError(f"{name}: expected a square matrix, got shape {A.shape}")
+    known_sorted = isinstance(A, sp.csr_matrix) and A.has_sorted_indices  # scipy caches it once known
     A = sp.csr_matrix(A, dtype=np.float64)
+    if known_sorted:
+        A.has_sorted_indices = True  # else a scan again when the hierarchy asks
     if A.nnz and not np.isfinite(A.data).all():
         raise InputError(f"{name}: contains NaN or inf entries")
     return A
@@ -181,8 +184,7 @@ class DirectSolver:
 
 def _sorted_csr(M) -> sp.csr_matrix:
     if not (isinstance(M, sp.csr_matrix) and M.has_sorted_indices):  # keep identity when possible
-        M = sp.csr_matrix(M)
-        M.sort_indices()
+        M = sp.csr_matrix(M).sorted_indices()  # a copy: arrays shared with a caller's stay as they are
     return M
 
 
@@ -280,6 +282,12 @@ class DiagonalGalerkin:
             raise RuntimeError("DiagonalGalerkin: a pair of P's nonzeros is missing from P^T P")
         self._Tt = sp.csr_matrix((val, pos, indptr), shape=(n, Z.nnz))
 
+    def scaled(self, c: float) -> "DiagonalGalerkin":
+        """The map of ``c C`` (``c x`` then gives ``c`` times the operator); ``T`` is shared."""
+        out = copy.copy(self)
+        out.c_data = self.c_data * float(c)
+        return out
+
     @staticmethod
     def size(P) -> int:
         """Entries of ``T`` for interpolation ``P`` (sum over fine rows of nnz squared)."""
@@ -288,8 +296,14 @@ class DiagonalGalerkin:
 
     def __call__(self, x) -> sp.csr_matrix:
         """``P^T (C + diag(x)) P`` as a sorted csr matrix."""
-        A1 = self.pattern.copy()
-        A1.data = self.c_data + self._Tt.T @ np.asarray(x, dtype=np.float64)
+        Z = self.pattern
+        # Z's index arrays as read-only views: an edit in place (dropping zeros) raises
+        # instead of corrupting every later operator
+        indices, indptr = Z.indices.view(), Z.indptr.view()
+        indices.flags.writeable = indptr.flags.writeable = False
+        A1 = sp.csr_matrix((self.c_data + self._Tt.T @ np.asarray(x, dtype=np.float64), indices, indptr),
+                           shape=Z.shape)
+        A1.has_sorted_indices = True  # Z's (scipy would scan for it)
         return A1
 
 
@@ -326,6 +340,12 @@ class ProductGalerkin:
             raise InputError(f"R: expected shape {self._P.shape[::-1]}, got {self._R.shape}")
         self._PtCP = _sorted_csr((self._R @ _as_square_csr(C, "C") @ self._P).tocsr())
 
+    def scaled(self, c: float) -> "ProductGalerkin":
+        """The same for ``c C``; ``P`` and ``R`` are shared."""
+        out = copy.copy(self)
+        out._PtCP = _sorted_csr((self._PtCP * float(c)).tocsr())
+        return out
+
     def __call__(self, x) -> sp.csr_matrix:
         """``P^T (C + diag(x)) P`` for ``x : (n,) float64``, as a sorted ``(n_c, n_c)`` csr matrix."""
         x = np.asarray(x, dtype=np.float64)
@@ -356,7 +376,7 @@ class VCycle:
         matrix entry (4-byte values beside the 4-byte indices) and the CG it preconditions
         needs the same iterations (measured to rtol 1e-8 on thin plates and membranes,
         ``docs/solver.md``); the float32 copies share the index arrays.  The operators are
-        scaled by the power of two nearest ``1 / max|diag A_0|`` and the input to unit
+        scaled by the power of two nearest ``1 / max|A_0|`` (``1 / max diag A_0``: SPD) and the input to unit
         max-norm, so a matrix of any magnitude stays inside float32's range; a cycle that
         still produces non-finite values (a near-singular coarse level) falls back to float64
         for good.
@@ -379,7 +399,9 @@ class VCycle:
         # a power of two: exact, and the cycle of c A is (1/c) times the cycle of A
         self._c = 1.0
         if self.dtype == np.float32:
-            d = float(np.max(np.abs(levels[0].A.diagonal()))) if levels[0].A.shape[0] else 0.0
+            # max |a_ij| is max a_ii for an SPD matrix, and needs no search for the diagonal
+            data = levels[0].A.data
+            d = max(float(data.max()), -float(data.min())) if data.size else 0.0
             if np.isfinite(d) and d > 0.0:
                 self._c = float(2.0 ** -np.round(np.log2(d)))
         # transfers unchanged since `previous` (an update changes only the A's) keep their copies
@@ -611,7 +633,7 @@ class MapSolver:
         grid_shape=None,
         direct_threshold: int = DIRECT_THRESHOLD,
     ):
-        self.A = _as_square_csr(A)
+        self.A = _sorted_csr(_as_square_csr(A))  # the hierarchy's finest level, sorted for its sweeps
         n = self.A.shape[0]
         if method not in ("auto", "rs", "sa", "direct", "geometric"):
             raise InputError(f"method: expected 'auto', 'rs', 'sa', 'direct' or 'geometric', got {method!r}")
@@ -698,8 +720,11 @@ class MapSolver:
             self.ml = pyamg.ruge_stuben_solver(self.A, max_coarse=500, keep=False, coarse_solver=COARSE_SOLVER)
         else:
             from .block_pinv import pyamg_block_pinv
+            from .energy_smoothing import pyamg_energy_smoothing
 
-            with pyamg_block_pinv():  # the energy smoothing's block inverses compiled (a quarter of the setup)
+            # the energy smoothing's block inverses and CG iterations compiled (a quarter of
+            # the setup, and a fifth of the rest)
+            with pyamg_block_pinv(), pyamg_energy_smoothing():
                 self.ml = pyamg.smoothed_aggregation_solver(
                     self.A,
                     B=self._B,
@@ -847,6 +872,45 @@ class MapSolver:
                 f"in {self.maxiter} iterations"
             )
         return X.reshape(b.shape), SolveInfo(total_it, residuals, converged, self.method, worst)
+
+    def scaled(self, c) -> "MapSolver":
+        """A solver for ``c A`` (and ``c C`` as its fixed part), sharing this one's interpolation.
+
+        Smoothed aggregation is invariant to a positive scale of the matrix (strength of
+        connection, aggregation and the energy-minimized prolongator depend on ratios of
+        entries only), so the hierarchy of ``c A`` is this one's with every operator times
+        ``c``: no setup.  (To rounding, which can flip a tie of the strength or pattern
+        filters, frequent on regular grids; either hierarchy is then as good.)  A model whose matrices are one matrix times a data-dependent number
+        (a prior weight set from the first frame's density) builds its hierarchy once, before
+        the data.  This solver is left unchanged.
+
+        Parameters
+        ----------
+        c : float
+            Positive finite scale.
+
+        Returns
+        -------
+        MapSolver
+        """
+        if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)):
+            raise InputError(f"c: expected a positive number, got {type(c).__name__}")
+        c = float(c)
+        if not (np.isfinite(c) and c > 0.0):
+            raise InputError(f"c: expected a positive finite number, got {c}")
+        out = copy.copy(self)
+        out.A = _sorted_csr((self.A * c).tocsr())
+        if self.method == "direct":
+            out._direct = DirectSolver(out.A)
+            return out
+        out.ml = copy.copy(self.ml)
+        out.ml.levels = [copy.copy(lvl) for lvl in self.ml.levels]
+        for lvl in out.ml.levels:
+            lvl.A = _sorted_csr((lvl.A * c).tocsr())
+        if self._galerkin is not None:
+            out._galerkin = self._galerkin.scaled(c)
+        out._finish_hierarchy(smoothers=False)  # the cycle's float32 transfers are shared
+        return out
 
     def aspreconditioner(self):
         """The hierarchy as a ``scipy.sparse.linalg.LinearOperator`` (one V-cycle)."""

@@ -120,6 +120,9 @@ def as_faces(F, n_vertices: int, name: str = "F") -> np.ndarray:
     return a
 
 
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def as_pose(T, name: str = "pose", *, tol: float = 1e-6) -> np.ndarray:
     """A finite rigid transform ``T : (4, 4) float64`` (rotation with det +1, last row 0 0 0 1).
 
@@ -134,7 +137,7 @@ def as_pose(T, name: str = "pose", *, tol: float = 1e-6) -> np.ndarray:
         raise InputError(f"{name}: expected a 4x4 matrix, got shape {a.shape}")
     if not np.isfinite(a).all():
         raise InputError(f"{name}: contains NaN or inf")
-    if not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
+    if (np.abs(a[3] - _LAST_ROW) > tol + 1e-5 * _LAST_ROW).any():  # np.allclose's test, without its overhead
         raise InputError(f"{name}: last row must be [0, 0, 0, 1], got {a[3].tolist()}")
     R = a[:3, :3]
     err = np.abs(R.T @ R - np.eye(3)).max()

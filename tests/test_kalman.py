@@ -150,6 +150,33 @@ def test_sequential_fusion_with_multigrid_and_hierarchy_reuse():
     assert warm <= 1 < cold
 
 
+def test_a_solver_built_beforehand_serves_the_updates_as_one_built_on_the_first_frame():
+    """prepare_solver(solver=...): a hierarchy for the prior at unit weight, scaled (MapSolver.scaled)."""
+    from surfkf.kalman import update_solver
+
+    rng = np.random.default_rng(14)
+    shape = (30, 30)
+    K = grid_stiffness2(shape, 1, spacing=1.0 / 29)
+    n = K.shape[0]
+    P = rng.random((200, 2))
+    scan = (grid_bilinear(shape, P, spacing=1.0 / 29), np.full(200, 1e2), np.sin(3 * P[:, 0]) * P[:, 1])
+    w = 8.0
+    kf = InformationKalmanFilter(w * K, None, np.zeros(n), 1e-2, method="sa", direct_threshold=0, rtol=1e-10)
+    unit = update_solver((K + 1e-3 * sp.identity(n)).tocsr(), K, method="sa", direct_threshold=0, rtol=1e-10)
+    kf.prepare_solver(solver=unit.scaled(w))
+    assert kf._solver.ml.levels[0].P is unit.ml.levels[0].P
+    info = kf.update(*scan)
+    assert info.method == "sa" and info.converged
+    A, b = map_system(w * K + 1e-2 * sp.identity(n), *scan)
+    assert _relerr(kf.mean, spd_solve(A, b)) < 1e-8
+    for bad in (dict(), dict(A=K, solver=unit), dict(solver=K)):
+        with pytest.raises(InputError):
+            kf.prepare_solver(**bad)
+    small = update_solver(sp.identity(4, format="csr"), sp.identity(4, format="csr"))
+    with pytest.raises(InputError, match="4"):
+        kf.prepare_solver(solver=small)
+
+
 def test_diagonal_mode_first_frame_is_the_exact_map():
     rng = np.random.default_rng(14)
     n = 25

@@ -310,3 +310,36 @@ def test_loose_per_frame_tolerance_stays_close_to_the_exact_filter():
     assert sum(its_loose) < 0.2 * sum(its_exact)  # the point of it
     assert np.sqrt(np.mean((loose - exact) ** 2)) < 0.15 * err
     assert np.sqrt(np.mean((loose - u_true) ** 2)) < 1.05 * err
+
+
+def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_frame():
+    """Smoothed aggregation is scale-invariant: built for unit density, scaled by the first frame's."""
+    import types
+
+    V, F = blob(5)
+    seq = static_sequence(V, F, n_views=3, intrinsics=Intrinsics.from_fov(160, 120, 40.0), sigma=1e-3, rng=2)
+    tm = TriMesh(V, F)
+    template = TriMesh(V - 0.002 * tm.vertex_normals, F)
+
+    def run(fu):
+        for fr in seq.frames:
+            fu.step_depth(fr.scan.depth, fr.camera.intrinsics, fr.camera.pose, 1e-3, fr.time)
+        return fu
+
+    fu = Fuser(template)
+    P0 = fu._unit_solver.ml.levels[0].P
+    run(fu)
+    assert fu.kf._solver.method == "sa" and fu.kf._solver.ml.levels[0].P is P0  # no setup inside a frame
+
+    def build_on_the_data(self, info_density, *args, **kwargs):  # the hierarchy before 2026-12-24
+        Fuser._build(self, info_density, *args, **kwargs)
+        self.kf.prepare_solver(self._prepare_matrix(self.kf.K_s, info_density))
+
+    ref = Fuser(template)
+    ref._build = types.MethodType(build_on_the_data, ref)
+    run(ref)
+    Pr = ref.kf._solver.ml.levels[0].P
+    assert Pr is not P0 and Pr.shape == P0.shape
+    assert np.abs((Pr - P0).toarray()).max() <= 1e-8 * np.abs(P0.toarray()).max()  # rounding, amplified by the setup
+    rms = np.sqrt(np.mean(ref.offsets**2))
+    assert np.sqrt(np.mean((fu.offsets - ref.offsets) ** 2)) <= 1e-8 * rms

@@ -442,3 +442,49 @@ def test_diagonal_galerkin_takes_unsorted_rows_of_p():
     ref = (P.T @ (C + sp.diags(x)) @ P).toarray()
     for G in (DiagonalGalerkin(C, Pu), DiagonalGalerkin(C.tocoo(), P)):
         assert np.abs(G(x).toarray() - ref).max() <= 1e-12 * np.abs(ref).max()
+
+
+def test_a_scaled_solver_shares_the_interpolation_and_solves_the_scaled_system():
+    K, H, d, X, rng = _problem(order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A, method="sa", order=2, coordinates=X, fixed=K, rtol=1e-10)
+    c = 37.25
+    t = s.scaled(c)
+    assert s.A is not t.A and abs(s.A * c - t.A).max() == 0.0 and abs(s.ml.levels[0].A - A).max() == 0.0
+    for ls, lt in zip(s.ml.levels, t.ml.levels):
+        assert abs(ls.A * c - lt.A).max() <= 1e-15 * abs(lt.A).max()
+        if hasattr(ls, "P"):
+            assert lt.P is ls.P and lt.R is ls.R
+    x_s, _ = s.solve(b)
+    x_t, info = t.solve(c * b)
+    assert info.converged and np.linalg.norm(x_t - x_s) <= 1e-8 * np.linalg.norm(x_s)
+    # smoothed aggregation on c A gives the same interpolation: the point of scaling.  (A scale
+    # that rounds can flip a tie of the strength or pattern filters, many on a regular grid:
+    # a power of two rounds nothing.  Fuser's test on an irregular mesh takes any scale.)
+    c2 = 32.0
+    t2 = s.scaled(c2)
+    fresh = MapSolver(c2 * A, method="sa", order=2, coordinates=X, fixed=c2 * K, rtol=1e-10)
+    for lf, lt in zip(fresh.ml.levels[:-1], t2.ml.levels[:-1]):
+        assert np.abs((lf.P - lt.P).toarray()).max() <= 1e-12 * np.abs(lf.P.toarray()).max()
+    # and the same coarse operators after an update with a lumped diagonal
+    A2, b2 = map_system(K, H, rng.uniform(0.5, 4.0, H.shape[0]), d)
+    lumped = np.asarray(abs(A2 - K).sum(axis=1)).ravel()
+    t2.update(c2 * A2, lumped=c2 * lumped)
+    fresh.update(c2 * A2, lumped=c2 * lumped)
+    for lf, lt in zip(fresh.ml.levels, t2.ml.levels):
+        assert np.abs((lf.A - lt.A).toarray()).max() <= 1e-12 * np.abs(lf.A.toarray()).max()
+    t.update(c * A2, lumped=c * lumped)
+    x2, info = t.solve(c * b2)
+    assert info.converged and np.linalg.norm(x2 - spd_solve(A2, b2)) <= 1e-7 * np.linalg.norm(x2)
+    assert abs(s.A - A).max() == 0.0  # the original is left alone
+
+
+def test_scaled_validates_and_scales_a_direct_solver():
+    K, H, d, X, _ = _problem(n=20, order=1)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A, method="direct")
+    x, _ = s.scaled(4.0).solve(4.0 * b)
+    assert np.allclose(x, spd_solve(A, b), rtol=1e-10, atol=1e-12)
+    for bad in (0.0, -1.0, np.nan, np.inf, "2", True):
+        with pytest.raises(InputError):
+            s.scaled(bad)
