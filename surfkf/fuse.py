@@ -266,11 +266,7 @@ class Fuser:
         self._threads = None
         st = self.settings
         self._solver_options = dict(order=prior_order(st.prior), rtol=st.rtol, **self._near_null())
-        # The prior at unit information density, its split between prior and dynamics and the
-        # update solver's hierarchy: all scale with the density the first frame sets (_build).
-        self._K1 = (smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr()
-        self._K_s1, self._K_F1 = memory_model(self._K1, st.memory)
-        self._unit_solver = update_solver(self._prepare_matrix(self._K_s1, 1.0), self._K_s1, **self._solver_options)
+        self._unit_solver = self._unit_hierarchy()
         if info_density is not None:
             self._build(as_positive(info_density, "info_density"))
 
@@ -283,7 +279,8 @@ class Fuser:
         self.process_noise = q
         n = self.template.n_vertices
         self.lam = smoothness_weight(info_density, self.smoothing, st.prior)
-        K, K_s, K_F = (info_density * M for M in (self._K1, self._K_s1, self._K_F1))  # lam K_unit, its split
+        K = (self.lam * self._K_unit).tocsr()
+        K_s, K_F = memory_model(K, st.memory)
         if st.memory == "sticky":
             damping = 1.0  # K_F = 0: a random walk; the damping value is irrelevant
         else:
@@ -299,12 +296,24 @@ class Fuser:
         self.kf = InformationKalmanFilter(K_s, dyn, np.zeros(n), S0=s0, information="diagonal", **self._solver_options)
         # The hierarchy of a data-independent matrix (prior plus the typical data information
         # per vertex, _prepare_matrix), built at unit density: a resumed run takes the same one.
-        self.kf.prepare_solver(solver=self._unit_solver.scaled(info_density))
+        unit = self._unit_solver or self._unit_hierarchy()
+        self._unit_solver = None  # not kept beside the filter's (a second _build rebuilds it)
+        self.kf.prepare_solver(solver=unit.scaled(info_density))
         self.noise_information = np.zeros(n)
 
     def _prepare_matrix(self, K_s, info_density: float) -> sp.csr_matrix:
         """What the update solver's hierarchy is built on: ``K_s`` plus the typical data diagonal."""
         return (K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr()
+
+    def _unit_hierarchy(self):
+        """The update solver for unit information density (``lam = ell^(2q)``), to be scaled.
+
+        The prior's weight, its split between prior and dynamics (:func:`memory_model`) and the
+        typical data diagonal are all proportional to the density the first frame sets.
+        """
+        st = self.settings
+        K_s1 = memory_model((smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr(), st.memory)[0]
+        return update_solver(self._prepare_matrix(K_s1, 1.0), K_s1, **self._solver_options)
 
     def _near_null(self) -> dict:
         """Near-null space of the update solver's smoothed aggregation.

@@ -880,9 +880,10 @@ class MapSolver:
         connection, aggregation and the energy-minimized prolongator depend on ratios of
         entries only), so the hierarchy of ``c A`` is this one's with every operator times
         ``c``: no setup.  (To rounding, which can flip a tie of the strength or pattern
-        filters, frequent on regular grids; either hierarchy is then as good.)  A model whose matrices are one matrix times a data-dependent number
-        (a prior weight set from the first frame's density) builds its hierarchy once, before
-        the data.  This solver is left unchanged.
+        filters, frequent on regular grids; either hierarchy is then as good.)  A model whose
+        matrices are one matrix times a data-dependent number (a prior weight set from the
+        first frame's density) builds its hierarchy once, before the data.  This solver is
+        left unchanged.
 
         Parameters
         ----------
@@ -905,8 +906,9 @@ class MapSolver:
             return out
         out.ml = copy.copy(self.ml)
         out.ml.levels = [copy.copy(lvl) for lvl in self.ml.levels]
-        for lvl in out.ml.levels:
+        for lvl in out.ml.levels[1:]:
             lvl.A = _sorted_csr((lvl.A * c).tocsr())
+        out.ml.levels[0].A = out.A
         if self._galerkin is not None:
             out._galerkin = self._galerkin.scaled(c)
         out._finish_hierarchy(smoothers=False)  # the cycle's float32 transfers are shared

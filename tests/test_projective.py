@@ -330,6 +330,7 @@ def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_fr
     P0 = fu._unit_solver.ml.levels[0].P
     run(fu)
     assert fu.kf._solver.method == "sa" and fu.kf._solver.ml.levels[0].P is P0  # no setup inside a frame
+    assert fu._unit_solver is None  # not kept beside the filter's
 
     def build_on_the_data(self, info_density, *args, **kwargs):  # the hierarchy before 2026-12-24
         Fuser._build(self, info_density, *args, **kwargs)

@@ -451,6 +451,7 @@ def test_a_scaled_solver_shares_the_interpolation_and_solves_the_scaled_system()
     c = 37.25
     t = s.scaled(c)
     assert s.A is not t.A and abs(s.A * c - t.A).max() == 0.0 and abs(s.ml.levels[0].A - A).max() == 0.0
+    assert t.ml.levels[0].A is t.A  # one finest matrix, not two
     for ls, lt in zip(s.ml.levels, t.ml.levels):
         assert abs(ls.A * c - lt.A).max() <= 1e-15 * abs(lt.A).max()
         if hasattr(ls, "P"):
