@@ -157,7 +157,7 @@ def main(argv=None) -> int:
             with_setup = (setup + sec.sum()) / views
             rows.append((mode, tm.n_vertices, f"edge {voxel * 1e3:.2f} mm", sec.mean(), sec.mean() / t_tsdf, ch, f1,
                          f"median frame {np.median(sec):.3f} s = {np.median(sec) / t_tsdf:.2f}x TSDF, first frame "
-                         f"(builds the filter) {sec[0]:.3f} s ({runs[0][1][0]:.3f} s in the first run), "
+                         f"(sets the filter up) {sec[0]:.3f} s ({runs[0][1][0]:.3f} s in the first run), "
                          f"{lin.mean():.2f} lin/frame; Fuser setup (prior, multigrid hierarchy; not in s / frame) "
                          f"{setup:.3f} s, with it {with_setup:.3f} s / frame = {with_setup / t_tsdf:.2f}x TSDF"))
     print(f"\nblob(6), {views} views 640x480, sigma {args.sigma * 1e3:g} mm, {args.outliers:.0%} outliers; "

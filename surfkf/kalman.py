@@ -273,7 +273,8 @@ class InformationKalmanFilter:
         Forwarded to :class:`surfkf.solve.MapSolver` for the update solve (``method``, ``order``,
         ``coordinates``, ``rtol``, ``maxiter``, ``strict``, ``direct_threshold``: default
         :data:`UPDATE_DIRECT_THRESHOLD`).  The hierarchy is built on the first non-empty frame
-        and reused (:meth:`MapSolver.update`) on every later one.
+        (or beforehand: :meth:`prepare_solver`) and reused (:meth:`MapSolver.update`) on every
+        later one.
 
     Attributes
     ----------
