@@ -13,8 +13,10 @@ on the finest level and 5 ms on the next, 33 of the 54 ms of the whole setup.
 ``pyamg.aggregation.smooth.cg_prolongation_smoothing``, diagonal 'local' weighting, no root
 nodes) on arrays of the pattern's blocks, in one compiled pass per iteration; other cases go to
 pyamg's own.  :func:`pyamg_energy_smoothing` lends it to pyamg for one setup.  Measured on the
-filter's thin plates (every level of one setup, the same prolongators to 3e-11 relative):
-33 -> 28 ms at 10k vertices, 131 -> 106 ms at 40k.  Most of what is left is the
+filter's thin plates (every level of one setup): 33 -> 28 ms at 10k vertices, 131 -> 106 ms
+at 40k, the same prolongators to rounding, which rows where the near-null space is nearly
+rank-deficient on the pattern amplify (3e-11 relative at 10k, 4e-9 at 40k, where a coarse
+level's prefilter can then flip a tie).  Most of what is left is the
 pattern-restricted product ``A X`` itself (5 per level), bound by its scattered reads as
 pyamg's C++ is; precomputing its terms or accumulating densely was no faster.
 """
@@ -136,6 +138,8 @@ def _smooth(a_indptr, a_indices, a_data, s_indptr, s_indices, t, Bb, BtBinv, max
             for r in range(br):
                 for c in range(bc):
                     pap += P[p, r, c] * AP[p, r, c]
+        if pap == 0.0:  # A P = 0 on the pattern: no step (pyamg would divide by zero)
+            break
         alpha = newsum / pap
         nonzero = False
         for p in range(t.shape[0]):
@@ -204,7 +208,9 @@ def cg_prolongation_smoothing(A, T, B, BtBinv, pattern, maxiter, tol, weighting=
     pattern : (N, M) bsr, blocks (b, c)
         Where the smoothed prolongator may have entries.
     maxiter : int
+        CG iterations.
     tol : float
+        The iteration stops once ``<R, D^-1 R>`` is below it (absolute, as pyamg's).
     weighting, Cpt_params
         As pyamg's; anything but 'local' weighting without root nodes, or non-float64 data,
         goes to pyamg's own function.

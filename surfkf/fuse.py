@@ -512,10 +512,10 @@ class Fuser:
         kf = None if self.kf is None else self.kf.snapshot()
         noise = None if self.noise_information is None else self.noise_information.copy()
         return (kf, self.time, self.frames_done, self._rng.bit_generator.state,
-                self.lam, getattr(self, "process_noise", None), noise)
+                self.lam, getattr(self, "process_noise", None), noise, self._unit_solver)
 
     def _restore_frame_state(self, saved) -> None:
-        kf, self.time, self.frames_done, rng_state, lam, q, noise = saved
+        kf, self.time, self.frames_done, rng_state, lam, q, noise, self._unit_solver = saved
         self._rng.bit_generator.state = rng_state
         if kf is None:  # the failed frame was the one that built the filter
             self.kf, self.lam, self.noise_information = None, None, None

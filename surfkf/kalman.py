@@ -174,9 +174,20 @@ def memory_model(K, mode="rest", *, rest_fraction=0.01):
 def update_solver(A, K_s, **solver_options) -> MapSolver:
     """The solver of the filter's update systems ``K_s + S' + H^T R^-1 H`` (eq. 29), built on ``A``.
 
-    :class:`~surfkf.solve.MapSolver` with ``fixed=K_s`` (the coarse operators from ``K_s`` plus
-    a lumped diagonal) and multigrid from :data:`UPDATE_DIRECT_THRESHOLD` unknowns;
-    ``solver_options`` go to it (they override that threshold).
+    Parameters
+    ----------
+    A : (n, n) sparse SPD
+        The matrix the hierarchy is built on (e.g. ``K_s`` plus a typical data diagonal).
+    K_s : (n, n) sparse
+        The prior stiffness, the part of every update matrix that never changes: the coarse
+        operators are built from it plus a lumped diagonal (``MapSolver(fixed=K_s)``).
+    **solver_options
+        Passed to :class:`~surfkf.solve.MapSolver`; ``direct_threshold`` defaults to
+        :data:`UPDATE_DIRECT_THRESHOLD` (multigrid from 1,000 unknowns).
+
+    Returns
+    -------
+    MapSolver
     """
     return MapSolver(A, fixed=K_s, **{"direct_threshold": UPDATE_DIRECT_THRESHOLD, **solver_options})
 
@@ -419,11 +430,15 @@ class InformationKalmanFilter:
             The matrix to build the hierarchy on.
         solver : MapSolver, optional
             Instead of ``A``: a solver built beforehand (:func:`update_solver`) for a matrix of
-            this filter's form, with ``K_s`` as its fixed part (e.g. :meth:`MapSolver.scaled` of
-            one built for the prior at unit weight before the data fixed the weight).
+            this filter's form, with this filter's ``K_s`` as its fixed part (e.g.
+            :meth:`MapSolver.scaled` of one built for the prior at unit weight before the data
+            fixed the weight).  Its own settings (``rtol``, ``maxiter``, ...) are the ones used,
+            and the filter takes it over: every update changes it in place, so give each
+            filter its own.
         """
         if (A is None) == (solver is None):
-            raise InputError("prepare_solver: expected one of A and solver")
+            got = "neither" if A is None else "both"
+            raise InputError(f"prepare_solver: expected exactly one of A and solver, got {got}")
         if solver is None:
             self._solver = update_solver(A, self.K_s, **self._solver_options)
             return

@@ -18,13 +18,31 @@ _ORIGINALS: dict = {}
 
 
 def original(module, name: str):
-    """``module.name`` as pyamg defines it, also while :func:`lend` has replaced it."""
+    """``module.name`` as pyamg defines it, also while :func:`lend` has replaced it.
+
+    Parameters
+    ----------
+    module : module
+        E.g. ``pyamg.aggregation.smooth``.
+    name : str
+        The attribute.
+    """
     return _ORIGINALS.get((module.__name__, name), getattr(module, name))
 
 
 @contextlib.contextmanager
 def lend(module, name: str, replacement):
-    """Within the block, ``module.name`` is ``replacement``; restored on exit or error."""
+    """Within the block, ``module.name`` is ``replacement``; restored on exit or error.
+
+    Parameters
+    ----------
+    module : module
+        The module whose attribute is lent (looked up by pyamg at call time).
+    name : str
+        The attribute.
+    replacement : object
+        What it is while the block runs.
+    """
     key = (module.__name__, name)
     with _LOCK:
         previous = getattr(module, name)

@@ -69,8 +69,13 @@ SA_MAX_COARSE = 100
 #: 46-55 CG iterations on a thin plate where this needs 10-13.  The pattern drops entries below
 #: 0.05 of their row's largest before smoothing (``prefilter``): a sparser P, coarse operators
 #: and hierarchy (thin plate on a 40k icosphere 1011 -> 766 bytes per unknown, 512^2 grid
-#: 790 -> 670), per-scan time equal or lower (512^2 strong 1.04 -> 0.88 s).
-SA_SMOOTH = ("energy", {"prefilter": {"theta": 0.05}})
+#: 790 -> 670), per-scan time equal or lower (512^2 strong 1.04 -> 0.88 s).  Always its 4
+#: iterations (``tol`` the smallest float, not pyamg's 1e-8): pyamg stops the smoothing when
+#: ``<R, D^-1 R>`` falls below ``tol``, an absolute threshold, so the hierarchy of ``c A`` was
+#: not that of ``A`` (a 40k-vertex filter's matrix at unit density stopped after 2 iterations on
+#: its third level); without it the setup depends on ratios of entries only
+#: (:meth:`MapSolver.scaled`), and matrices of ordinary scale get the same hierarchy as before.
+SA_SMOOTH = ("energy", {"prefilter": {"theta": 0.05}, "tol": float(np.finfo(np.float64).tiny)})
 
 #: Strength of connection of ``method='sa'``, per level (the last entry repeats): on the finest
 #: level every matrix neighbour counts (theta 0: the stencil is the model's), on the coarser ones
@@ -182,6 +187,16 @@ class DirectSolver:
         return x, SolveInfo(0, [res], True, "direct", res)
 
 
+def _as_scale(c) -> float:
+    """A positive finite scale factor as ``float``."""
+    if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)):
+        raise InputError(f"c: expected a positive number, got {type(c).__name__}")
+    c = float(c)
+    if not (np.isfinite(c) and c > 0.0):
+        raise InputError(f"c: expected a positive finite number, got {c}")
+    return c
+
+
 def _sorted_csr(M) -> sp.csr_matrix:
     if not (isinstance(M, sp.csr_matrix) and M.has_sorted_indices):  # keep identity when possible
         M = sp.csr_matrix(M).sorted_indices()  # a copy: arrays shared with a caller's stay as they are
@@ -283,9 +298,9 @@ class DiagonalGalerkin:
         self._Tt = sp.csr_matrix((val, pos, indptr), shape=(n, Z.nnz))
 
     def scaled(self, c: float) -> "DiagonalGalerkin":
-        """The map of ``c C`` (``c x`` then gives ``c`` times the operator); ``T`` is shared."""
+        """The map of ``c C`` for a positive ``c`` (``c x`` then gives ``c`` times the operator); ``T`` is shared."""
         out = copy.copy(self)
-        out.c_data = self.c_data * float(c)
+        out.c_data = self.c_data * _as_scale(c)
         return out
 
     @staticmethod
@@ -341,9 +356,9 @@ class ProductGalerkin:
         self._PtCP = _sorted_csr((self._R @ _as_square_csr(C, "C") @ self._P).tocsr())
 
     def scaled(self, c: float) -> "ProductGalerkin":
-        """The same for ``c C``; ``P`` and ``R`` are shared."""
+        """The same for ``c C``, ``c`` positive; ``P`` and ``R`` are shared."""
         out = copy.copy(self)
-        out._PtCP = _sorted_csr((self._PtCP * float(c)).tocsr())
+        out._PtCP = _sorted_csr((self._PtCP * _as_scale(c)).tocsr())
         return out
 
     def __call__(self, x) -> sp.csr_matrix:
@@ -879,8 +894,9 @@ class MapSolver:
         Smoothed aggregation is invariant to a positive scale of the matrix (strength of
         connection, aggregation and the energy-minimized prolongator depend on ratios of
         entries only), so the hierarchy of ``c A`` is this one's with every operator times
-        ``c``: no setup.  (To rounding, which can flip a tie of the strength or pattern
-        filters, frequent on regular grids; either hierarchy is then as good.)  A model whose
+        ``c``: no setup (``SA_SMOOTH`` has no absolute tolerance for this).  To rounding, which
+        can flip a tie of the strength or pattern filters, frequent on regular grids (either
+        hierarchy is then as good); at a power-of-two ``c`` nothing rounds.  A model whose
         matrices are one matrix times a data-dependent number (a prior weight set from the
         first frame's density) builds its hierarchy once, before the data.  This solver is
         left unchanged.
@@ -894,11 +910,7 @@ class MapSolver:
         -------
         MapSolver
         """
-        if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)):
-            raise InputError(f"c: expected a positive number, got {type(c).__name__}")
-        c = float(c)
-        if not (np.isfinite(c) and c > 0.0):
-            raise InputError(f"c: expected a positive finite number, got {c}")
+        c = _as_scale(c)
         out = copy.copy(self)
         out.A = _sorted_csr((self.A * c).tocsr())
         if self.method == "direct":

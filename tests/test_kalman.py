@@ -160,17 +160,22 @@ def test_a_solver_built_beforehand_serves_the_updates_as_one_built_on_the_first_
     n = K.shape[0]
     P = rng.random((200, 2))
     scan = (grid_bilinear(shape, P, spacing=1.0 / 29), np.full(200, 1e2), np.sin(3 * P[:, 0]) * P[:, 1])
-    w = 8.0
-    kf = InformationKalmanFilter(w * K, None, np.zeros(n), 1e-2, method="sa", direct_threshold=0, rtol=1e-10)
+    w = 0.125  # a power of two: nothing rounds, the hierarchies must be equal
+    options = dict(method="sa", direct_threshold=0, rtol=1e-10)
+    kf = InformationKalmanFilter(w * K, None, np.zeros(n), 1e-2, **options)
     unit = update_solver((K + 1e-3 * sp.identity(n)).tocsr(), K, method="sa", direct_threshold=0, rtol=1e-10)
     kf.prepare_solver(solver=unit.scaled(w))
     assert kf._solver.ml.levels[0].P is unit.ml.levels[0].P
-    info = kf.update(*scan)
-    assert info.method == "sa" and info.converged
+    ref = InformationKalmanFilter(w * K, None, np.zeros(n), 1e-2, **options)
+    ref.prepare_solver((w * (K + 1e-3 * sp.identity(n))).tocsr())  # built on the scaled matrix itself
+    info, info_ref = kf.update(*scan), ref.update(*scan)
+    assert info.method == "sa" and info.converged and info.iterations == info_ref.iterations
+    for lv, lr in zip(kf._solver.ml.levels, ref._solver.ml.levels):
+        assert abs(lv.A - lr.A).max() <= 1e-12 * abs(lr.A).max()
     A, b = map_system(w * K + 1e-2 * sp.identity(n), *scan)
     assert _relerr(kf.mean, spd_solve(A, b)) < 1e-8
-    for bad in (dict(), dict(A=K, solver=unit), dict(solver=K)):
-        with pytest.raises(InputError):
+    for bad, msg in ((dict(), "neither"), (dict(A=K, solver=unit), "both"), (dict(solver=K), "MapSolver")):
+        with pytest.raises(InputError, match=msg):
             kf.prepare_solver(**bad)
     small = update_solver(sp.identity(4, format="csr"), sp.identity(4, format="csr"))
     with pytest.raises(InputError, match="4"):

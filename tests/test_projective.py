@@ -312,8 +312,13 @@ def test_loose_per_frame_tolerance_stays_close_to_the_exact_filter():
     assert np.sqrt(np.mean((loose - u_true) ** 2)) < 1.05 * err
 
 
-def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_frame():
-    """Smoothed aggregation is scale-invariant: built for unit density, scaled by the first frame's."""
+@pytest.mark.parametrize("smoothing", [None, 1e-3])
+def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_frame(smoothing):
+    """Smoothed aggregation is scale-invariant: built for unit density, scaled by the first frame's.
+
+    A 1 mm smoothing length makes the unit-density matrix ~1e-12 of the real one: an absolute
+    tolerance anywhere in the setup would show there.
+    """
     import types
 
     V, F = blob(5)
@@ -326,7 +331,8 @@ def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_fr
             fu.step_depth(fr.scan.depth, fr.camera.intrinsics, fr.camera.pose, 1e-3, fr.time)
         return fu
 
-    fu = Fuser(template)
+    settings = FuseSettings(smoothing=smoothing)
+    fu = Fuser(template, settings)
     P0 = fu._unit_solver.ml.levels[0].P
     run(fu)
     assert fu.kf._solver.method == "sa" and fu.kf._solver.ml.levels[0].P is P0  # no setup inside a frame
@@ -336,11 +342,13 @@ def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_fr
         Fuser._build(self, info_density, *args, **kwargs)
         self.kf.prepare_solver(self._prepare_matrix(self.kf.K_s, info_density))
 
-    ref = Fuser(template)
+    ref = Fuser(template, settings)
     ref._build = types.MethodType(build_on_the_data, ref)
     run(ref)
-    Pr = ref.kf._solver.ml.levels[0].P
-    assert Pr is not P0 and Pr.shape == P0.shape
-    assert np.abs((Pr - P0).toarray()).max() <= 1e-8 * np.abs(P0.toarray()).max()  # rounding, amplified by the setup
+    levels, ref_levels = fu.kf._solver.ml.levels, ref.kf._solver.ml.levels
+    assert len(levels) == len(ref_levels) >= 3 and ref_levels[0].P is not P0
+    for lv, lr in zip(levels[:-1], ref_levels[:-1]):  # rounding, amplified by the setup
+        assert lv.P.shape == lr.P.shape
+        assert np.abs((lv.P - lr.P).toarray()).max() <= 1e-8 * np.abs(lr.P.toarray()).max()
     rms = np.sqrt(np.mean(ref.offsets**2))
     assert np.sqrt(np.mean((fu.offsets - ref.offsets) ** 2)) <= 1e-8 * rms

@@ -462,6 +462,12 @@ def test_a_scaled_solver_shares_the_interpolation_and_solves_the_scaled_system()
     # smoothed aggregation on c A gives the same interpolation: the point of scaling.  (A scale
     # that rounds can flip a tie of the strength or pattern filters, many on a regular grid:
     # a power of two rounds nothing.  Fuser's test on an irregular mesh takes any scale.)
+    for c_small in (2.0**-30, 2.0**-60):  # down, too: no absolute tolerance in the setup
+        small = s.scaled(c_small)
+        fresh = MapSolver(c_small * A, method="sa", order=2, coordinates=X, fixed=c_small * K, rtol=1e-10)
+        assert len(fresh.ml.levels) == len(small.ml.levels)
+        for lf, lt in zip(fresh.ml.levels[:-1], small.ml.levels[:-1]):
+            assert np.abs((lf.P - lt.P).toarray()).max() <= 1e-12 * np.abs(lf.P.toarray()).max()
     c2 = 32.0
     t2 = s.scaled(c2)
     fresh = MapSolver(c2 * A, method="sa", order=2, coordinates=X, fixed=c2 * K, rtol=1e-10)
@@ -489,3 +495,5 @@ def test_scaled_validates_and_scales_a_direct_solver():
     for bad in (0.0, -1.0, np.nan, np.inf, "2", True):
         with pytest.raises(InputError):
             s.scaled(bad)
+        with pytest.raises(InputError):
+            DiagonalGalerkin(K, sp.identity(K.shape[0], format="csr")).scaled(bad)
