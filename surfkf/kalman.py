@@ -616,17 +616,32 @@ class InformationKalmanFilter:
             self._Kd, self._Kd_diag, self._Kd_nnz0 = Kd, self.K_s.diagonal().copy(), Kd.nnz
         return self._Kd
 
-    def _prior_plus_diagonal(self, s, W=None) -> sp.csr_matrix:
-        """``K_s + diag(s) (+ W)``, ``W`` given by its values on :meth:`_prior_pattern`.
-
-        The index arrays are read-only views of the pattern's: an edit in place (e.g. dropping
-        explicit zeros) would corrupt every later frame's matrix, so it raises instead.
-        """
+    def _prior_plus_diagonal(self, s) -> sp.csr_matrix:
+        """``K_s + diag(s)`` on :meth:`_prior_pattern`."""
         Kd = self._prior_pattern()
         data = Kd.data.copy()
         data[self._Kd_pos] = self._Kd_diag + s
-        if W is not None:
-            data += W
+        return self._on_pattern(data)
+
+    def _system_on_pattern(self, s, W):
+        """``(K_s + diag(s) + W, lumps of W)`` for ``W`` given by its values on :meth:`_prior_pattern`.
+
+        One compiled pass (:func:`surfkf.normal_equations.system_on_pattern`) for the matrix and
+        ``W``'s row sums; the lumps as :meth:`_lumps` gives them.
+        """
+        from .normal_equations import system_on_pattern
+
+        Kd = self._prior_pattern()
+        data, rowsum = system_on_pattern(Kd.data, Kd.indptr, self._Kd_pos, self._Kd_diag + s, W)
+        return self._on_pattern(data), {"rowsum": rowsum, "diagonal": W[self._Kd_pos]}
+
+    def _on_pattern(self, data) -> sp.csr_matrix:
+        """``data`` on :meth:`_prior_pattern`, sharing its index arrays as read-only views.
+
+        An edit in place (e.g. dropping explicit zeros) would corrupt every later frame's
+        matrix, so it raises instead.
+        """
+        Kd = self._Kd
         indices, indptr = Kd.indices.view(), Kd.indptr.view()
         indices.flags.writeable = indptr.flags.writeable = False
         A = sp.csr_matrix((data, indices, indptr), shape=Kd.shape)
@@ -682,11 +697,8 @@ class InformationKalmanFilter:
         self._Kd, self._Kd_pos = U, np.flatnonzero(U.indices == row)
 
     def _lumps(self, W) -> dict:
-        """Row sums of ``|W|`` and the diagonal of ``W`` (:func:`_lump`), for a csr ``W`` or its pattern values."""
-        if not isinstance(W, np.ndarray):
-            return {rule: _lump(W, rule) for rule in ("rowsum", "diagonal")}
-        Kd = self._Kd  # every row holds its diagonal: no empty segment in reduceat
-        return {"rowsum": np.add.reduceat(np.abs(W), Kd.indptr[:-1]), "diagonal": W[self._Kd_pos]}
+        """Row sums of ``|W|`` and the diagonal of ``W`` (:func:`_lump`), for a csr ``W``."""
+        return {rule: _lump(W, rule) for rule in ("rowsum", "diagonal")}
 
     def _posterior(self, H, Rinv, d, x0, rtol):
         """``(x_+, W or None for an empty frame, UpdateInfo)``; no state change.
@@ -731,10 +743,10 @@ class InformationKalmanFilter:
             if self.information == "diagonal":
                 # (K_s + S'_- + H^T R^-1 H) du = H^T R^-1 (d - H u)   (eq. 29; exact data term)
                 if isinstance(W, np.ndarray):
-                    A = self._prior_plus_diagonal(self._s, W)
+                    A, W = self._system_on_pattern(self._s, W)
                 else:
                     A = (self._prior_plus_diagonal(self._s) + W).tocsr()
-                W = self._lumps(W)
+                    W = self._lumps(W)
                 lumped = self._s + W["rowsum"]
             else:
                 A = (self.K_s + self._Sp + W).tocsr()

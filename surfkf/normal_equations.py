@@ -7,7 +7,10 @@ two sparse matrix products and a sparse sum per frame (transpose, ``H^T R^-1 H``
 3.8-5 ms on a 10k-node frame of 25k rows) by one pass over the rows (1.5-1.9 ms with a
 thin-plate prior), and the system matrix is ``K_s``'s pattern with new values.
 
-numba compiles the loop on first use and caches it (:func:`surfkf.jit.compiled`).
+:func:`system_on_pattern` then forms ``K_s + S' + W`` and ``W``'s row sums (the lumped data
+information) in one more pass over the pattern.
+
+numba compiles the loops on first use and caches them (:func:`surfkf.jit.compiled`).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import scipy.sparse as sp
 from .errors import InputError
 from .jit import compiled
 
-__all__ = ["information_on_pattern"]
+__all__ = ["information_on_pattern", "system_on_pattern"]
 
 #: Longest row of ``H`` accumulated in place (a triangle's row has 3 entries).
 MAX_ROW = 64
@@ -123,3 +126,55 @@ def information_on_pattern(H: sp.csr_matrix, rinv: np.ndarray, pattern: sp.csr_m
     W = _accumulate(H.indptr, H.indices, np.ascontiguousarray(H.data, dtype=np.float64), rinv,
                     pattern.indptr, pattern.indices, int(pattern.nnz))
     return W if W.size == pattern.nnz else None
+
+
+@compiled
+def _system(kd_data, indptr, diag_pos, diag, W, A, rowsum):
+    for i in range(indptr.size - 1):
+        acc = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            w = W[p]
+            A[p] = kd_data[p] + w
+            acc += abs(w)
+        rowsum[i] = acc
+        d = diag_pos[i]
+        A[d] = diag[i] + W[d]
+
+
+def system_on_pattern(data, indptr, diag_pos, diag, W):
+    """The update matrix's values ``C + W`` with the diagonal ``diag + W_ii``, and ``W``'s row sums of ``|W|``.
+
+    One pass over the pattern instead of a copy, a scatter, a sum and a segmented reduction
+    (the filter's ``K_s + S' + W`` and its lumped data information, eq. 27).
+
+    Parameters
+    ----------
+    data : (nnz,) float64
+        The fixed part's values on the pattern (its diagonal entries are replaced).
+    indptr : (n + 1,) int
+        The pattern's row pointers (every row holds its diagonal).
+    diag_pos : (n,) int
+        Position of each row's diagonal entry.
+    diag : (n,) float64
+        The new diagonal, before ``W``'s.
+    W : (nnz,) float64
+        ``W``'s values on the pattern (:func:`information_on_pattern`).
+
+    Returns
+    -------
+    A : (nnz,) float64
+    rowsum : (n,) float64
+        ``sum_j |W_ij|``.
+    """
+    n = indptr.size - 1
+    data, W, diag = (np.ascontiguousarray(a, dtype=np.float64) for a in (data, W, diag))
+    if data.shape != W.shape or data.shape != (int(indptr[-1]),) or diag.shape != (n,) or np.shape(diag_pos) != (n,):
+        raise InputError(f"system_on_pattern: expected data and W of {int(indptr[-1])} values and diag, diag_pos "
+                         f"of {n}, got {data.shape}, {W.shape}, {diag.shape}, {np.shape(diag_pos)}")
+    if n and (np.min(diag_pos) < 0 or np.max(diag_pos) >= data.size):  # the loop reads unchecked
+        raise InputError(f"diag_pos: expected positions in [0, {data.size})")
+    A = np.empty_like(data)
+    rowsum = np.empty(n)
+    _system(data, indptr, diag_pos, diag, W, A, rowsum)
+    return A, rowsum
+

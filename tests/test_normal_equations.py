@@ -145,3 +145,25 @@ def test_a_diagonal_sparse_rinv_is_taken_as_its_weights(monkeypatch):
         means.append(kf.mean)
     assert used == [True, True]
     np.testing.assert_array_equal(means[0], means[1])
+
+
+def test_the_system_and_its_row_sums_in_one_pass_equal_the_sparse_sums():
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(3)
+    Kd = (K + sp.identity(n, format="csr")).tocsr()
+    Kd.sort_indices()
+    pos = np.flatnonzero(Kd.indices == np.repeat(np.arange(n), np.diff(Kd.indptr)))
+    H = _rows(F, n, 400, rng)
+    W = ne.information_on_pattern(H, rng.uniform(0.5, 2.0, 400), Kd)
+    s = rng.uniform(0.0, 1.0, n)
+    A, rowsum = ne.system_on_pattern(Kd.data, Kd.indptr, pos, K.diagonal() + s, W)
+    Wm = sp.csr_matrix((W, Kd.indices, Kd.indptr), shape=Kd.shape)
+    np.testing.assert_allclose(sp.csr_matrix((A, Kd.indices, Kd.indptr), shape=Kd.shape).toarray(),
+                               (K + sp.diags(s) + Wm).toarray(), rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(rowsum, np.asarray(abs(Wm).sum(axis=1)).ravel(), rtol=1e-14)
+    with pytest.raises(InputError, match="values"):
+        ne.system_on_pattern(Kd.data[:-1], Kd.indptr, pos, s, W)
+    with pytest.raises(InputError, match="diag_pos"):
+        ne.system_on_pattern(Kd.data, Kd.indptr, pos + Kd.nnz, s, W)
+
