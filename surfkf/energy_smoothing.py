@@ -38,7 +38,10 @@ __all__ = ["cg_prolongation_smoothing", "pyamg_energy_smoothing"]
 def _incomplete_product(a_indptr, a_indices, a_data, s_indptr, s_indices, x, out, pos):
     """``out = (A X)`` on the pattern ``S`` (blocks of ``A X`` outside it are not formed)."""
     br, bc = x.shape[1], x.shape[2]
-    out[:] = 0.0
+    for p in range(out.shape[0]):
+        for r in range(br):
+            for c in range(bc):
+                out[p, r, c] = 0.0
     for i in range(s_indptr.size - 1):
         for p in range(s_indptr[i], s_indptr[i + 1]):
             pos[s_indices[p]] = p
@@ -65,7 +68,9 @@ def _satisfy_constraints(s_indptr, s_indices, u, Bb, BtBinv):
     UB = np.zeros((br, k))
     G = np.zeros((br, k))
     for i in range(s_indptr.size - 1):
-        UB[:] = 0.0
+        for r in range(br):
+            for m in range(k):
+                UB[r, m] = 0.0
         for p in range(s_indptr[i], s_indptr[i + 1]):
             J = s_indices[p]
             for r in range(br):
@@ -105,13 +110,18 @@ def _smooth(a_indptr, a_indices, a_data, s_indptr, s_indices, t, Bb, BtBinv, max
         if dinv[r] != 0.0:
             dinv[r] = 1.0 / dinv[r]
     pos = np.full(nbc, -1, np.int32)
-    R = np.empty_like(t)
+    shape = (t.shape[0], br, bc)
+    R = np.empty(shape)
     _incomplete_product(a_indptr, a_indices, a_data, s_indptr, s_indices, t, R, pos)
-    R *= -1.0
+    # flat views for the elementwise steps (single loops: the same work, far less to compile)
+    tf, Rf = t.reshape(-1), R.reshape(-1)
+    for e in range(Rf.size):
+        Rf[e] = -Rf[e]
     _satisfy_constraints(s_indptr, s_indices, R, Bb, BtBinv)
-    Z = np.empty_like(t)
-    P = np.zeros_like(t)
-    AP = np.empty_like(t)
+    Z = np.empty(shape)
+    P = np.zeros(shape)
+    AP = np.empty(shape)
+    Zf, Pf, APf = Z.reshape(-1), P.reshape(-1), AP.reshape(-1)
     oldsum = 0.0
     it = 0
     while it < maxiter:
@@ -126,29 +136,23 @@ def _smooth(a_indptr, a_indices, a_data, s_indptr, s_indices, t, Bb, BtBinv, max
         if newsum < tol:
             break
         beta = 0.0 if it == 0 else newsum / oldsum
-        for p in range(t.shape[0]):
-            for r in range(br):
-                for c in range(bc):
-                    P[p, r, c] = Z[p, r, c] + beta * P[p, r, c]
+        for e in range(Pf.size):
+            Pf[e] = Zf[e] + beta * Pf[e]
         oldsum = newsum
         _incomplete_product(a_indptr, a_indices, a_data, s_indptr, s_indices, P, AP, pos)
         _satisfy_constraints(s_indptr, s_indices, AP, Bb, BtBinv)
         pap = 0.0
-        for p in range(t.shape[0]):
-            for r in range(br):
-                for c in range(bc):
-                    pap += P[p, r, c] * AP[p, r, c]
+        for e in range(Pf.size):
+            pap += Pf[e] * APf[e]
         if pap == 0.0:  # A P = 0 on the pattern: no step (pyamg would divide by zero)
             break
         alpha = newsum / pap
         nonzero = False
-        for p in range(t.shape[0]):
-            for r in range(br):
-                for c in range(bc):
-                    t[p, r, c] += alpha * P[p, r, c]
-                    R[p, r, c] -= alpha * AP[p, r, c]
-                    if R[p, r, c] != 0.0:
-                        nonzero = True
+        for e in range(Pf.size):
+            tf[e] += alpha * Pf[e]
+            Rf[e] -= alpha * APf[e]
+            if Rf[e] != 0.0:
+                nonzero = True
         it += 1
         if not nonzero:  # pyamg's residual is R's stored count, which drops zero blocks
             break
@@ -171,7 +175,9 @@ def _embed(t_indptr, t_indices, t_data, s_indptr, s_indices, out):
                     b = mid
             if a == hi or s_indices[a] != J:
                 return False
-            out[a] += t_data[q]
+            for r in range(out.shape[1]):  # scalar loops: an array expression here compiles for seconds
+                for c in range(out.shape[2]):
+                    out[a, r, c] += t_data[q, r, c]
     return True
 
 
