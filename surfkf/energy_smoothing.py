@@ -28,6 +28,7 @@ import contextlib
 import numpy as np
 import scipy.sparse as sp
 
+from .galerkin_kernel import _lower_bound
 from .jit import compiled
 from .pyamg_lend import lend, original
 
@@ -166,13 +167,7 @@ def _embed(t_indptr, t_indices, t_data, s_indptr, s_indices, out):
         lo, hi = s_indptr[i], s_indptr[i + 1]
         for q in range(t_indptr[i], t_indptr[i + 1]):
             J = t_indices[q]
-            a, b = lo, hi
-            while a < b:  # first position with a column >= J (rows sorted)
-                mid = (a + b) // 2
-                if s_indices[mid] < J:
-                    a = mid + 1
-                else:
-                    b = mid
+            a = _lower_bound(s_indices, lo, hi, J)  # rows sorted
             if a == hi or s_indices[a] != J:
                 return False
             for r in range(out.shape[1]):  # scalar loops: an array expression here compiles for seconds

@@ -71,7 +71,7 @@ import scipy.sparse as sp
 
 from .dynamics import LagrangianDynamics, _as_state, _as_stiffness, _per_node
 from .errors import InputError
-from .solve import MapSolver
+from .solve import MapSolver, _on_pattern
 from .validate import as_positive
 
 __all__ = ["UpdateInfo", "InformationKalmanFilter", "memory_model", "update_solver"]
@@ -621,7 +621,7 @@ class InformationKalmanFilter:
         Kd = self._prior_pattern()
         data = Kd.data.copy()
         data[self._Kd_pos] = self._Kd_diag + s
-        return self._on_pattern(data)
+        return _on_pattern(Kd, data)  # read-only index views of the pattern
 
     def _system_on_pattern(self, s, W):
         """``(K_s + diag(s) + W, lumps of W)`` for ``W`` given by its values on :meth:`_prior_pattern`.
@@ -633,20 +633,8 @@ class InformationKalmanFilter:
 
         Kd = self._prior_pattern()
         data, rowsum = system_on_pattern(Kd.data, Kd.indptr, self._Kd_pos, self._Kd_diag + s, W)
-        return self._on_pattern(data), {"rowsum": rowsum, "diagonal": W[self._Kd_pos]}
+        return _on_pattern(Kd, data), {"rowsum": rowsum, "diagonal": W[self._Kd_pos]}
 
-    def _on_pattern(self, data) -> sp.csr_matrix:
-        """``data`` on :meth:`_prior_pattern`, sharing its index arrays as read-only views.
-
-        An edit in place (e.g. dropping explicit zeros) would corrupt every later frame's
-        matrix, so it raises instead.
-        """
-        Kd = self._Kd
-        indices, indptr = Kd.indices.view(), Kd.indptr.view()
-        indices.flags.writeable = indptr.flags.writeable = False
-        A = sp.csr_matrix((data, indices, indptr), shape=Kd.shape)
-        A.has_sorted_indices = True  # the pattern's (scipy would scan for it)
-        return A
 
     def _data_information(self, H, Ri):
         """``W = H^T R^-1 H`` (eq. 27) and ``g``'s operator ``H^T R^-1``.

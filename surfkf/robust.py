@@ -91,6 +91,12 @@ def _log_phi(r2: np.ndarray, s: np.ndarray, dim: int) -> np.ndarray:
     return -0.5 * r2 / (s * s) - dim * np.log(s) - 0.5 * dim * _LOG2PI
 
 
+def _log_components(r2: np.ndarray, s1, s2, eps: float, dim: int):
+    """``(log (1 - eps) phi(r; s1), log eps phi(r; s2))``, the inlier and outlier terms of eq. (35)."""
+    with np.errstate(divide="ignore"):
+        return _log_phi(r2, s1, dim) + np.log1p(-eps), _log_phi(r2, s2, dim) + np.log(eps)
+
+
 def _inlier_posterior(a, b) -> np.ndarray:
     """``1 / (1 + exp(b - a))`` from the log components ``a`` (inlier), ``b`` (outlier).
 
@@ -159,10 +165,7 @@ class ContaminatedGaussian:
         return r * r
 
     def _log_components(self, r2):
-        l1 = _log_phi(r2, self.sigma1, self.dim)
-        l2 = _log_phi(r2, self.sigma2, self.dim)
-        with np.errstate(divide="ignore"):
-            return l1 + np.log1p(-self.epsilon), l2 + np.log(self.epsilon)
+        return _log_components(r2, self.sigma1, self.sigma2, self.epsilon, self.dim)
 
     def log_density(self, r) -> np.ndarray:
         """``log p(r)`` of eq. (35) (density of the ``dim``-dimensional residual)."""
@@ -374,12 +377,8 @@ def estimate_parameters(
     r2 = r * r
     model = ContaminatedGaussian(s1, s2, eps, dim)  # validates sigma2 > sigma1 once; EM keeps it
 
-    def log_components(s1, s2, eps):  # ContaminatedGaussian._log_components without a model per step
-        with np.errstate(divide="ignore"):
-            return _log_phi(r2, s1, dim) + np.log1p(-eps), _log_phi(r2, s2, dim) + np.log(eps)
-
     # the two log components serve the log-likelihood of this model and the E-step of the next
-    a, b = log_components(s1, s2, eps)
+    a, b = _log_components(r2, s1, s2, eps, dim)  # no model object per EM step
     ll = [float(np.logaddexp(a, b).sum())]
     converged = False
     it = 0
@@ -394,7 +393,7 @@ def estimate_parameters(
         if s2_fixed is None and m - sw > 0:
             lo2, hi2 = s2_bounds(scale)
             s2 = float(np.clip(np.sqrt(np.sum((1.0 - w) * r2) / (dim * (m - sw))), lo2, hi2))
-        a, b = log_components(s1, s2, eps)
+        a, b = _log_components(r2, s1, s2, eps, dim)
         ll.append(float(np.logaddexp(a, b).sum()))
         if ll[-1] - ll[-2] < tol * m:
             converged = True

@@ -197,6 +197,19 @@ def _as_scale(c) -> float:
     return c
 
 
+def _on_pattern(pattern: sp.csr_matrix, data: np.ndarray) -> sp.csr_matrix:
+    """``data`` on a sorted csr ``pattern``, sharing its index arrays as read-only views.
+
+    An edit in place (e.g. dropping explicit zeros) would corrupt every later matrix on the
+    pattern, so it raises instead; the sorted flag is set (scipy would scan for it).
+    """
+    indices, indptr = pattern.indices.view(), pattern.indptr.view()
+    indices.flags.writeable = indptr.flags.writeable = False
+    M = sp.csr_matrix((data, indices, indptr), shape=pattern.shape)
+    M.has_sorted_indices = True
+    return M
+
+
 def _sorted_csr(M) -> sp.csr_matrix:
     if not (isinstance(M, sp.csr_matrix) and M.has_sorted_indices):  # keep identity when possible
         M = sp.csr_matrix(M).sorted_indices()  # a copy: arrays shared with a caller's stay as they are
@@ -311,15 +324,7 @@ class DiagonalGalerkin:
 
     def __call__(self, x) -> sp.csr_matrix:
         """``P^T (C + diag(x)) P`` as a sorted csr matrix."""
-        Z = self.pattern
-        # Z's index arrays as read-only views: an edit in place (dropping zeros) raises
-        # instead of corrupting every later operator
-        indices, indptr = Z.indices.view(), Z.indptr.view()
-        indices.flags.writeable = indptr.flags.writeable = False
-        A1 = sp.csr_matrix((self.c_data + self._Tt.T @ np.asarray(x, dtype=np.float64), indices, indptr),
-                           shape=Z.shape)
-        A1.has_sorted_indices = True  # Z's (scipy would scan for it)
-        return A1
+        return _on_pattern(self.pattern, self.c_data + self._Tt.T @ np.asarray(x, dtype=np.float64))
 
 
 def _with_dtype(M, dtype, scale: float = 1.0):
