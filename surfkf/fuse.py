@@ -297,7 +297,8 @@ class Fuser:
         # A whisper of information on the template keeps K_s + S' definite on the prior's null
         # space (rigid motions in offset space) before data arrive.
         s0 = 1e-9 * info_density * self.template.vertex_areas
-        self.kf = InformationKalmanFilter(K_s, dyn, np.zeros(n), S0=s0, information="diagonal", **self._solver_options)
+        self.kf = InformationKalmanFilter(K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
+                                          elements=self.template.F, **self._solver_options)
         # The hierarchy of a data-independent matrix (prior plus the typical data information
         # per vertex, _prepare_matrix), built at unit density: a resumed run takes the same one.
         unit = self._unit_solver or self._unit_hierarchy()
@@ -424,8 +425,8 @@ class Fuser:
             U = None if U is None else U[keep]
         stats.points_used = int(P.shape[0])
 
-        def linearize(mesh):
-            return self._measure(mesh, P, s, U), s, scale, scale  # a kept point: its own noise, `scale` x weight
+        def linearize(mesh):  # a kept point: its own noise, `scale` x weight
+            return self._measure(mesh, P, s, U), s, scale, scale, None
 
         self._iterated_update(linearize, stats)
         return self._finish(stats, t0)
@@ -506,7 +507,7 @@ class Fuser:
             a = first.pop() if first and np.array_equal(mesh.V, self.template.V) else associate(mesh)
             first.clear()
             stats.points_used = a.m
-            return a.measurement, a.sigma, a.pixels, np.maximum(1.0, beta * a.pixels)
+            return a.measurement, a.sigma, a.pixels, np.maximum(1.0, beta * a.pixels), a.face
 
         self._iterated_update(linearize, stats)
         return self._finish(stats, t0)
@@ -551,10 +552,11 @@ class Fuser:
     def _iterated_update(self, linearize, stats: FrameStats) -> None:
         """The iterated EKF update of one frame (eqs. 30-31), committed to the filter.
 
-        ``linearize(mesh) -> (Measurement, sigma : (p,), scale, noise)`` attaches the frame to a
-        surface; ``scale`` (scalar or per point) multiplies the weights (information a row stands
-        for), ``noise`` is the covariance of a row's data term relative to its information
-        (:attr:`noise_information`).
+        ``linearize(mesh) -> (Measurement, sigma : (p,), scale, noise, face)`` attaches the frame
+        to a surface; ``scale`` (scalar or per point) multiplies the weights (information a row
+        stands for), ``noise`` is the covariance of a row's data term relative to its information
+        (:attr:`noise_information`), ``face`` (or ``None``) the triangle whose corners are each
+        row's columns (the filter's shortcut for ``H^T R^-1 H``).
         """
         snap = self.kf.snapshot()
         u = np.array(self.kf.mean)
@@ -563,7 +565,7 @@ class Fuser:
         robust = None
         committed = None
         for it in range(int(self.settings.iterations)):
-            meas, s, scale, noise = linearize(self.template.with_vertices(self.vertices(u)))
+            meas, s, scale, noise, face = linearize(self.template.with_vertices(self.vertices(u)))
             if meas.m == 0:
                 break  # nothing attached (at the first linearization: a frame without data)
             if it:
@@ -584,7 +586,7 @@ class Fuser:
                 stats.residual_rms = float(np.sqrt(np.mean(meas.r**2)))
             # Iterated EKF: linearized at u, d_lin - H u_pred = r + H (u - u_pred)   (eqs. 30-31)
             d_lin = meas.r + meas.H @ u
-            info = self.kf.update(meas.H, Rinv, d_lin, x0=u)
+            info = self.kf.update(meas.H, Rinv, d_lin, x0=u, element=face)
             total_it += info.iterations
             u_new = np.array(self.kf.mean)
             step = float(np.sqrt(np.mean((u_new - u) ** 2)))

@@ -280,6 +280,12 @@ class InformationKalmanFilter:
         Initial velocity (second-order dynamics only; default 0).
     velocity_information : float or (n,) float64
         Information of ``v0`` (``'dense'`` mode with a mass only).
+    elements : (t, k) int, optional
+        Node tuples that a measurement row may couple (e.g. the mesh's triangles, ``k = 3``).
+        An update whose rows name their element (``element=``) then accumulates
+        ``H^T R^-1 H`` through each element's positions, found once
+        (:func:`surfkf.normal_equations.information_on_elements`), instead of searching the
+        pattern every frame; the result is the same.
     **solver_options
         Forwarded to :class:`surfkf.solve.MapSolver` for the update solve (``method``, ``order``,
         ``coordinates``, ``rtol``, ``maxiter``, ``strict``, ``direct_threshold``: default
@@ -316,11 +322,21 @@ class InformationKalmanFilter:
         data_information: str = "rowsum",
         v0=None,
         velocity_information=1.0,
+        elements=None,
         **solver_options,
     ):
         self.K_s = _as_stiffness(K_s, "K_s")
         n = self.K_s.shape[0]
         self.n = n
+        self._elements = None
+        if elements is not None:
+            E = np.asarray(elements)
+            if E.ndim != 2 or E.shape[1] < 1 or not np.issubdtype(E.dtype, np.integer):
+                raise InputError(f"elements: expected (t, k) integer node indices, got {E.dtype} of shape {E.shape}")
+            if E.size and (E.min() < 0 or E.max() >= n):
+                raise InputError(f"elements: node indices must lie in [0, {n})")
+            self._elements = np.ascontiguousarray(E, dtype=np.int64)
+        self._element_pos = None  # (pattern, positions) once an update names its rows' elements
         self._Kd = None  # K_s with explicit diagonal, built on the first sparse update
         self._Kd_fixed = False  # True once widening it was refused (see _widen_pattern)
         if dynamics is not None and not isinstance(dynamics, LagrangianDynamics):
@@ -553,7 +569,7 @@ class InformationKalmanFilter:
             W = sp.diags(w)
             self._Sp = (W @ self._Sp @ W).tocsr()
 
-    def update(self, H, Rinv, d, *, x0=None, rtol=None) -> UpdateInfo:
+    def update(self, H, Rinv, d, *, x0=None, rtol=None, element=None) -> UpdateInfo:
         """Fuse one frame of linear measurements ``d = H u + r``, ``r ~ N(0, R)`` (eq. 24).
 
         Parameters
@@ -571,6 +587,10 @@ class InformationKalmanFilter:
             :meth:`posterior_mean` in a re-attachment loop).  Ignored by direct solves.
         rtol : float, optional
             Relative residual tolerance of the solve (default: the solver's).
+        element : (m,) int, optional
+            With ``elements`` given at construction: the element whose nodes each row's columns
+            are, in the element's order (rows of one element best consecutive).  A speed hint:
+            rows that do not match are accumulated the general way.
 
         Returns
         -------
@@ -582,7 +602,7 @@ class InformationKalmanFilter:
         (re-attach springs at the new surface), use :meth:`posterior_mean`, which changes nothing,
         and commit the final linearization with :meth:`update`.
         """
-        x, W, info = self._posterior(H, Rinv, d, x0, rtol)
+        x, W, info = self._posterior(H, Rinv, d, x0, rtol, element)
         if W is None:
             return info
         self._x = x
@@ -596,14 +616,14 @@ class InformationKalmanFilter:
             self._Sp = (self._Sp + W).tocsr()
         return info
 
-    def posterior_mean(self, H, Rinv, d, *, x0=None, rtol=None):
+    def posterior_mean(self, H, Rinv, d, *, x0=None, rtol=None, element=None):
         """The mean :meth:`update` would produce, without changing the filter.
 
         Same parameters as :meth:`update`.  Returns ``(u, UpdateInfo)`` with ``u : (n,) or (n, k)``
         (a new array).  Use it to iterate the linearization of eqs. (30)-(31) around the
         updated surface, then call :meth:`update` once with the final ``H`` and ``d``.
         """
-        x, _, info = self._posterior(H, Rinv, d, x0, rtol)
+        x, _, info = self._posterior(H, Rinv, d, x0, rtol, element)
         return x[self._pos].copy(), info
 
     def _prior_pattern(self) -> sp.csr_matrix:
@@ -636,7 +656,7 @@ class InformationKalmanFilter:
         return _on_pattern(Kd, data), {"rowsum": rowsum, "diagonal": W[self._Kd_pos]}
 
 
-    def _data_information(self, H, Ri):
+    def _data_information(self, H, Ri, element=None):
         """``W = H^T R^-1 H`` (eq. 27) and ``g``'s operator ``H^T R^-1``.
 
         Returns ``(W, HtRi)``: in 'diagonal' mode with a diagonal ``R^-1`` and ``W`` inside
@@ -645,8 +665,14 @@ class InformationKalmanFilter:
         and ``HtRi`` is ``None``; otherwise ``W`` is a csr matrix.
         """
         if isinstance(Ri, np.ndarray) and self.information == "diagonal":
-            from .normal_equations import information_on_pattern
+            from .normal_equations import information_on_elements, information_on_pattern
 
+            if element is not None and self._elements is not None:
+                pos = self._positions_of_elements()
+                if pos is not None:
+                    W = information_on_elements(H, Ri, element, self._elements, pos, self._prior_pattern().nnz)
+                    if W is not None:
+                        return W, None
             W = information_on_pattern(H, Ri, self._prior_pattern())
             if W is not None:
                 return W, None
@@ -661,6 +687,27 @@ class InformationKalmanFilter:
             if H.nnz and np.diff(H.indptr).max() <= MAX_ROW:
                 self._widen_pattern(H)  # the next frame's rows on the same nodes accumulate in place
         return W, HtRi
+
+    def _positions_of_elements(self):
+        """:func:`surfkf.normal_equations.element_positions` of ``elements`` on :meth:`_prior_pattern`.
+
+        Found once per pattern (a widened pattern gets new ones); ``None`` if some element's
+        couplings are not in the pattern and cannot be added.
+        """
+        from .normal_equations import element_positions
+
+        Kd = self._prior_pattern()
+        if self._element_pos is not None and self._element_pos[0] is Kd:
+            return self._element_pos[1]
+        pos = element_positions(self._elements, Kd)
+        if pos.size and pos.min() < 0 and not self._Kd_fixed:  # couplings K_s leaves out
+            t, k = self._elements.shape
+            E = sp.csr_matrix((np.ones(t * k), self._elements.ravel(), np.arange(0, t * k + 1, k)), shape=(t, self.n))
+            self._widen_pattern(E)
+            Kd = self._prior_pattern()
+            pos = element_positions(self._elements, Kd)
+        self._element_pos = (Kd, None if pos.size and pos.min() < 0 else pos)
+        return self._element_pos[1]
 
     def _widen_pattern(self, H) -> None:
         """Add the couplings of ``H``'s rows to :meth:`_prior_pattern` as explicit zeros.
@@ -688,7 +735,7 @@ class InformationKalmanFilter:
         """Row sums of ``|W|`` and the diagonal of ``W`` (:func:`_lump`), for a csr ``W``."""
         return {rule: _lump(W, rule) for rule in ("rowsum", "diagonal")}
 
-    def _posterior(self, H, Rinv, d, x0, rtol):
+    def _posterior(self, H, Rinv, d, x0, rtol, element=None):
         """``(x_+, W or None for an empty frame, UpdateInfo)``; no state change.
 
         ``W`` is ``H^T R^-1 H`` as a csr matrix ('sparse', 'dense') or, in 'diagonal' mode, its
@@ -707,7 +754,7 @@ class InformationKalmanFilter:
         r = d - H @ u
         before = _rms(r)
         # W = H^T R^-1 H, the data information (eq. 27)
-        W, HtRi = self._data_information(H, Ri)
+        W, HtRi = self._data_information(H, Ri, element)
         # g = H^T R^-1 (d - H u), the spring forces (eq. 11)
         g = HtRi @ r if HtRi is not None else H.T @ (Ri.reshape((m,) + (1,) * (r.ndim - 1)) * r)
         if self.information == "dense":

@@ -7,6 +7,11 @@ two sparse matrix products and a sparse sum per frame (transpose, ``H^T R^-1 H``
 3.8-5 ms on a 10k-node frame of 25k rows) by one pass over the rows (1.5-1.9 ms with a
 thin-plate prior), and the system matrix is ``K_s``'s pattern with new values.
 
+:func:`information_on_elements` does the same for rows that name their element (a triangle),
+through the element's ``k x k`` positions in the pattern found once (:func:`element_positions`):
+no search per frame, 2.8 against 7.8 ms on a 40k-vertex depth frame (97k rows; 0.32 against
+1.2 ms at 10k).
+
 :func:`system_on_pattern` then forms ``K_s + S' + W`` and ``W``'s row sums (the lumped data
 information) in one more pass over the pattern.
 
@@ -19,9 +24,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
+from .galerkin_kernel import _lower_bound
 from .jit import compiled
 
-__all__ = ["information_on_pattern", "system_on_pattern"]
+__all__ = ["element_positions", "information_on_elements", "information_on_pattern", "system_on_pattern"]
 
 #: Longest row of ``H`` accumulated in place (a triangle's row has 3 entries).
 MAX_ROW = 64
@@ -122,10 +128,127 @@ def information_on_pattern(H: sp.csr_matrix, rinv: np.ndarray, pattern: sp.csr_m
         raise InputError("pattern: expected sorted column indices")
     if pattern.nnz == 0:
         return np.zeros(0) if H.nnz == 0 else None
-    # index arrays as they are (int32 or int64: numba compiles one version for each)
-    W = _accumulate(H.indptr, H.indices, np.ascontiguousarray(H.data, dtype=np.float64), rinv,
-                    pattern.indptr, pattern.indices, int(pattern.nnz))
+    # index arrays viewed unsigned (validated non-negative above; csr pointers are): numba then
+    # indexes without wrap-around tests, 7.6 against 10.3 ms on a 40k-vertex frame's 97k rows
+    from .jit import unsigned
+
+    W = _accumulate(unsigned(H.indptr), unsigned(H.indices), np.ascontiguousarray(H.data, dtype=np.float64), rinv,
+                    unsigned(pattern.indptr), unsigned(pattern.indices), int(pattern.nnz))
     return W if W.size == pattern.nnz else None
+
+
+@compiled
+def _element_positions(E, Ap, Ai):
+    t, k = E.shape
+    pos = np.empty((t, k * k), np.int64)
+    for e in range(t):
+        for a in range(k):
+            r = E[e, a]
+            for b in range(k):
+                c = E[e, b]
+                p = _lower_bound(Ai, Ap[r], Ap[r + 1], c)
+                pos[e, a * k + b] = p if p < Ap[r + 1] and Ai[p] == c else -1
+    return pos
+
+
+def element_positions(E, pattern: sp.csr_matrix) -> np.ndarray:
+    """Where each element's couplings lie in a sorted csr pattern.
+
+    Parameters
+    ----------
+    E : (t, k) int64
+        Elements as node tuples (e.g. a mesh's triangles), nodes in ``[0, n)``.
+    pattern : (n, n) csr_matrix
+        Sorted indices.
+
+    Returns
+    -------
+    (t, k * k) int64
+        Position in ``pattern`` of entry ``(E[e, a], E[e, b])`` at column ``a k + b`` of row ``e``;
+        -1 where the pattern has no such entry.
+    """
+    E = np.ascontiguousarray(E, dtype=np.int64)
+    n = pattern.shape[0]
+    if E.ndim != 2 or (E.size and (E.min() < 0 or E.max() >= n)):
+        raise InputError(f"E: expected (t, k) node indices in [0, {n}), got shape {E.shape}")
+    if not pattern.has_sorted_indices:
+        raise InputError("pattern: expected sorted column indices")
+    return _element_positions(E, pattern.indptr, pattern.indices)
+
+
+@compiled
+def _accumulate_elements(element, Hp, Hi, Hx, ri, E, pos, nnz):
+    W = np.zeros(nnz)
+    m = element.size
+    k = E.shape[1]
+    block = np.zeros(k * k)
+    cur = -1
+    for i in range(m + 1):
+        e = element[i] if i < m else -1
+        if e != cur:  # flush the run of rows on element `cur`
+            if cur >= 0:
+                for q in range(k * k):
+                    W[pos[cur, q]] += block[q]
+                    block[q] = 0.0
+            if i == m:
+                break
+            cur = e
+        p0 = Hp[i]
+        if Hp[i + 1] - p0 != k:
+            return np.zeros(0)
+        for a in range(k):
+            if Hi[p0 + a] != E[e, a]:
+                return np.zeros(0)
+        w = ri[i]
+        for a in range(k):
+            va = Hx[p0 + a] * w
+            for b in range(k):
+                block[a * k + b] += va * Hx[p0 + b]
+    return W
+
+
+def information_on_elements(H: sp.csr_matrix, rinv: np.ndarray, element: np.ndarray, E: np.ndarray,
+                            positions: np.ndarray, nnz: int) -> np.ndarray | None:
+    """``H^T diag(rinv) H`` on a pattern, for rows on the nodes of one element each.
+
+    Parameters
+    ----------
+    H : (m, n) csr_matrix
+        Row ``i`` holds exactly the ``k`` entries of columns ``E[element[i]]``, in that order.
+    rinv : (m,) float64
+    element : (m,) int64
+        Each row's element, in ``[0, t)``; the rows of one element best consecutive (each run
+        is added to ``W`` once).
+    E : (t, k) int64
+        The elements (:func:`element_positions`).
+    positions : (t, k * k) int64
+        :func:`element_positions` of ``E`` on the pattern, without -1.
+    nnz : int
+        Entries of the pattern.
+
+    Returns
+    -------
+    (nnz,) float64 or None
+        ``W``'s values on the pattern, or ``None`` when a row is not on its element's nodes
+        (the caller then takes :func:`information_on_pattern`).
+    """
+    if not (sp.issparse(H) and H.format == "csr"):
+        raise InputError(f"H: expected a csr matrix, got {type(H).__name__}")
+    m = H.shape[0]
+    rinv = np.ascontiguousarray(rinv, dtype=np.float64)
+    element = np.ascontiguousarray(element, dtype=np.int64)
+    if rinv.shape != (m,) or element.shape != (m,):
+        raise InputError(f"rinv, element: expected shape ({m},) (one per row of H), got {rinv.shape}, {element.shape}")
+    t = E.shape[0]
+    if positions.shape != (t, E.shape[1] ** 2):
+        raise InputError(f"positions: expected shape ({t}, {E.shape[1] ** 2}) for E of shape {E.shape}, got {positions.shape}")
+    if m and (element.min() < 0 or element.max() >= t):
+        raise InputError(f"element: expected indices in [0, {t})")
+    if H.indptr[0] != 0 or H.indptr[-1] > H.indices.size:
+        raise InputError("H: malformed csr row pointers")
+    W = _accumulate_elements(element, H.indptr, H.indices, np.ascontiguousarray(H.data, dtype=np.float64), rinv,
+                             E, positions, int(nnz))
+    return W if W.size == nnz else None
 
 
 @compiled

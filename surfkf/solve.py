@@ -415,6 +415,9 @@ class VCycle:
     def _build(self, previous) -> None:
         import scipy.linalg as sla
 
+        from .cycle_kernel import prepare  # numba loads on first use only
+        from .jit import unsigned
+
         levels = self._levels_in
         # a power of two: exact, and the cycle of c A is (1/c) times the cycle of A
         self._c = 1.0
@@ -431,14 +434,16 @@ class VCycle:
         self._sources = []
         self._levels = []
         for lv in levels[:-1]:
-            mats = [_with_dtype(lv.A, self.dtype, self._c)]
-            for M in (lv.R, lv.P):
-                src, cp = old.get(id(M), (None, None))
-                if src is not M:
-                    cp = _with_dtype(M, self.dtype)
-                self._sources.append((M, cp))
-                mats.append(cp)
-            self._levels.append(tuple(mats))
+            A = _sorted_csr(lv.A)
+            ptr, idx = unsigned(A.indptr), unsigned(A.indices)
+            val, dinv = prepare(ptr, idx, A.data, self._c, self.dtype)
+            src, cp = old.get(id(lv.P), (None, None))
+            if src is not lv.P:
+                P = _sorted_csr(lv.P)
+                cp = (unsigned(P.indptr), unsigned(P.indices), np.ascontiguousarray(P.data, dtype=self.dtype),
+                      int(P.shape[1]))
+            self._sources.append((lv.P, cp))
+            self._levels.append((ptr, idx, val, dinv) + cp)
         Ac = levels[-1].A * self._c
         self._dense = None
         if Ac.shape[0] <= DENSE_COARSE:
@@ -464,28 +469,31 @@ class VCycle:
             return b * 0.0
         # the compiled sweeps read raw memory: a contiguous copy in the cycle's precision
         with np.errstate(over="ignore", invalid="ignore"):
-            x = self._cycle(np.ascontiguousarray(b / scale, dtype=self.dtype), 0)
+            x = self._cycle(np.ascontiguousarray(b / scale, dtype=self.dtype))
         if self.dtype == np.float32 and not np.isfinite(x).all():
             self.dtype = np.dtype(np.float64)  # float32 range exceeded: this cycle in float64
             self._build(None)
-            x = self._cycle(np.ascontiguousarray(b / scale), 0)
+            x = self._cycle(np.ascontiguousarray(b / scale))
         return x.astype(np.float64) * (scale * self._c)
 
-    def _cycle(self, b, lvl: int) -> np.ndarray:
-        from pyamg import amg_core
+    def _cycle(self, b) -> np.ndarray:
+        from .cycle_kernel import correct_smooth, restrict_residual, smooth
 
-        if lvl == len(self._levels):
-            return self._coarse(b)
-        A, R, P = self._levels[lvl]
-        n = A.shape[0]
-        x = np.zeros(n, dtype=self.dtype)
-        gs = amg_core.gauss_seidel
-        gs(A.indptr, A.indices, A.data, x, b, 0, n, 1)  # pre-smoothing: symmetric sweep
-        gs(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
-        x += P @ self._cycle(R @ (b - A @ x), lvl + 1)
-        gs(A.indptr, A.indices, A.data, x, b, 0, n, 1)  # post-smoothing: symmetric sweep
-        gs(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
-        return x
+        # down: smooth from zero, restrict the residual; up: correct and smooth again
+        xs, bs = [], [b]
+        for ptr, idx, val, dinv, pptr, pidx, pval, nc in self._levels:
+            x = np.zeros(ptr.shape[0] - 1, dtype=self.dtype)
+            smooth(ptr, idx, val, dinv, x, bs[-1])
+            bc = np.empty(nc, dtype=self.dtype)
+            restrict_residual(ptr, idx, val, x, bs[-1], pptr, pidx, pval, bc)
+            xs.append(x)
+            bs.append(bc)
+        xc = self._coarse(bs[-1])
+        for k in range(len(self._levels) - 1, -1, -1):
+            ptr, idx, val, dinv, pptr, pidx, pval, _ = self._levels[k]
+            correct_smooth(pptr, pidx, pval, xc, ptr, idx, val, dinv, xs[k], bs[k])
+            xc = xs[k]
+        return xc
 
 
 def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):

@@ -167,3 +167,86 @@ def test_the_system_and_its_row_sums_in_one_pass_equal_the_sparse_sums():
     with pytest.raises(InputError, match="diag_pos"):
         ne.system_on_pattern(Kd.data, Kd.indptr, pos + Kd.nnz, s, W)
 
+
+
+def _face_rows(F, n, m, rng):
+    """``m`` rows on random triangles, consecutive rows often on the same one; with each row's face."""
+    f = np.repeat(rng.integers(0, F.shape[0], (m + 3) // 4), 4)[:m]
+    f[::7] = rng.integers(0, F.shape[0], f[::7].size)  # runs broken up, a face met again later
+    vals = rng.normal(size=(m, 3))
+    H = sp.csr_matrix((vals.ravel(), F[f].ravel(), np.arange(0, 3 * m + 1, 3)), shape=(m, n))
+    return H, f
+
+
+def test_values_through_element_positions_are_the_sparse_product():
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(5)
+    H, f = _face_rows(F, n, 600, rng)
+    rinv = rng.uniform(0.5, 2.0, H.shape[0])
+    pos = ne.element_positions(F, K)
+    assert pos.shape == (len(F), 9) and pos.min() >= 0
+    W = ne.information_on_elements(H, rinv, f, F.astype(np.int64), pos, K.nnz)
+    got = sp.csr_matrix((W, K.indices, K.indptr), shape=K.shape).toarray()
+    np.testing.assert_allclose(got, (H.T @ sp.diags(rinv) @ H).toarray(), rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(W, ne.information_on_pattern(H, rinv, K), rtol=1e-13, atol=1e-13)
+
+
+def test_rows_off_their_element_are_reported_and_bad_input_rejected():
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(6)
+    H, f = _face_rows(F, n, 50, rng)
+    E, pos, ri = F.astype(np.int64), ne.element_positions(F, K), np.ones(50)
+    swapped = H.copy()
+    swapped.indices[[3, 4]] = swapped.indices[[4, 3]]  # row 1's corners in another order
+    assert ne.information_on_elements(swapped, ri, f, E, pos, K.nnz) is None
+    wrong = f.copy()
+    wrong[10] = (wrong[10] + 1) % len(F)
+    assert ne.information_on_elements(H, ri, wrong, E, pos, K.nnz) is None
+    short = H.copy()
+    short.data[0] = 0.0
+    short.eliminate_zeros()  # row 0 with 2 entries
+    assert ne.information_on_elements(short, ri, f, E, pos, K.nnz) is None
+    with pytest.raises(InputError, match="element"):
+        ne.information_on_elements(H, ri, f[:-1], E, pos, K.nnz)
+    with pytest.raises(InputError, match="element"):
+        ne.information_on_elements(H, ri, f + len(F), E, pos, K.nnz)
+    with pytest.raises(InputError, match="positions"):
+        ne.information_on_elements(H, ri, f, E, pos[:, :4], K.nnz)
+    with pytest.raises(InputError, match="E"):
+        ne.element_positions(F + n, K)
+    # a coupling the pattern lacks is -1, not a neighbour's position
+    far = int(np.flatnonzero(K[0].toarray().ravel() == 0)[0])
+    p = ne.element_positions(np.array([[0, far]]), K)[0]  # (0, 0), (0, far), (far, 0), (far, far)
+    assert p[1] == p[2] == -1 and K.indices[p[0]] == 0 and K.indices[p[3]] == far
+    assert p[0] in range(K.indptr[0], K.indptr[1]) and p[3] in range(K.indptr[far], K.indptr[far + 1])
+
+
+@pytest.mark.parametrize("grid", [False, True])
+def test_filter_updates_naming_their_elements_equal_those_without(monkeypatch, grid):
+    # on a regular grid the membrane lacks the diagonal edges: the elements widen the pattern once
+    from surfkf.shapes import grid_patch
+
+    V, F = grid_patch(9, 9, 1.0) if grid else icosphere(2)
+    K = membrane_energy(V, F).tocsr()
+    K.sort_indices()
+    n = K.shape[0]
+    rng = np.random.default_rng(7)
+    frames = [(*_face_rows(F, n, 300, rng), rng.uniform(0.5, 2.0, 300), rng.normal(size=300)) for _ in range(3)]
+    real, used = ne.information_on_elements, []
+    monkeypatch.setattr(ne, "information_on_elements", lambda *a: used.append(real(*a) is not None) or real(*a))
+    out = []
+    for named in (True, False):
+        kf = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct",
+                                     elements=F if named else None)
+        for H, f, ri, d in frames:
+            kf.update(H, ri, d, element=f if named else None)
+        out.append((kf.mean, kf.time_varying_information().diagonal()))
+    assert used == [True] * 3  # every named frame took the element path, none of the others
+    for a, b in zip(*out):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    with pytest.raises(InputError, match="elements"):
+        InformationKalmanFilter(K, None, np.zeros(n), elements=F + n)
+    with pytest.raises(InputError, match="elements"):
+        InformationKalmanFilter(K, None, np.zeros(n), elements=F.astype(float))

@@ -350,5 +350,7 @@ def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_fr
     for lv, lr in zip(levels[:-1], ref_levels[:-1]):  # rounding, amplified by the setup
         assert lv.P.shape == lr.P.shape
         assert np.abs((lv.P - lr.P).toarray()).max() <= 1e-8 * np.abs(lr.P.toarray()).max()
+    # the V-cycle runs in float32 (rounding 6e-8): equal prolongators to 1e-12 can round apart
+    # there; a setup that is really different (pyamg's absolute tolerance) ends 1.6e-2 away
     rms = np.sqrt(np.mean(ref.offsets**2))
-    assert np.sqrt(np.mean((fu.offsets - ref.offsets) ** 2)) <= 1e-8 * rms
+    assert np.sqrt(np.mean((fu.offsets - ref.offsets) ** 2)) <= 1e-7 * rms

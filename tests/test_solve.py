@@ -281,16 +281,18 @@ def test_vcycle_reuses_the_transfers_copies_after_an_update():
     s.update(A2)
     after = s._cycle
     assert after is not before
-    for (A_b, R_b, P_b), (A_a, R_a, P_a) in zip(before._levels, after._levels):
-        assert R_a is R_b and P_a is P_b  # unchanged transfers: the same float32 copies
-    assert not np.array_equal(before._levels[0][0].data, after._levels[0][0].data)
+    assert len(before._levels) == len(after._levels) >= 1
+    for lb, la in zip(before._levels, after._levels):
+        # (ptr, idx, val, dinv, P's ptr, idx, val, columns): unchanged transfers, the same float32 copies
+        assert all(x is y for x, y in zip(lb[4:7], la[4:7]))
+    assert not np.array_equal(before._levels[0][2], after._levels[0][2])
     fresh = VCycle(s.ml.levels, dtype=np.float64, previous=after)  # another precision: new copies
-    assert fresh._levels[0][1].dtype == np.float64
+    assert fresh._levels[0][6].dtype == np.float64 and fresh._levels[0][6] is not after._levels[0][6]
     # a cycle that fell back to float64 (what VCycle does when float32 overflows) stays there
     after.dtype = np.dtype(np.float64)
     after._build(None)
     s.update(A)
-    assert s._cycle.dtype == np.float64 and s._cycle._levels[0][0].dtype == np.float64
+    assert s._cycle.dtype == np.float64 and s._cycle._levels[0][2].dtype == np.float64
 
 
 def test_grid_prolongation_interpolates_linear_fields_exactly():
@@ -497,3 +499,79 @@ def test_scaled_validates_and_scales_a_direct_solver():
             s.scaled(bad)
         with pytest.raises(InputError):
             DiagonalGalerkin(K, sp.identity(K.shape[0], format="csr")).scaled(bad)
+
+
+def _reference_vcycle(levels, b):
+    """The V-cycle of :class:`VCycle` in float64 with pyamg's Gauss-Seidel and scipy's products (slow)."""
+    import scipy.linalg as sla
+    from pyamg import amg_core
+
+    def cycle(lvl, b):
+        A = sp.csr_matrix(levels[lvl].A)
+        if lvl == len(levels) - 1:
+            return sla.solve(A.toarray(), b, assume_a="pos")
+        P = sp.csr_matrix(levels[lvl].P)
+        x = np.zeros_like(b)
+        n = len(b)
+        for _ in range(2):
+            for start, stop, step in ((0, n, 1), (n - 1, -1, -1)):
+                amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, start, stop, step)
+            if _ == 0:
+                x += P @ cycle(lvl + 1, P.T @ (b - A @ x))
+        return x
+
+    return cycle(0, b)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_the_compiled_vcycle_is_the_reference_cycle(order):
+    K, H, d, X, rng = _problem(n=48, order=order)
+    A, _ = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A, method="sa", order=order, coordinates=X)
+    levels = s.ml.levels
+    assert len(levels) >= 3
+    b = rng.standard_normal(A.shape[0])
+    ref = _reference_vcycle(levels, b)
+    got64 = VCycle(levels, dtype=np.float64)(b)
+    np.testing.assert_allclose(got64, ref, rtol=1e-11, atol=1e-11 * np.abs(ref).max())
+    got32 = VCycle(levels)(b)  # float32: to its rounding
+    assert np.abs(got32 - ref).max() <= 1e-5 * np.abs(ref).max()
+    # SPD to rounding, as CG needs it
+    c = rng.standard_normal(A.shape[0])
+    M = VCycle(levels, dtype=np.float64)
+    assert abs(c @ M(b) - b @ M(c)) <= 1e-12 * np.linalg.norm(b) * np.linalg.norm(M(c))
+    assert b @ M(b) > 0
+
+
+def test_the_compiled_sweep_skips_rows_without_a_positive_diagonal():
+    from pyamg import amg_core
+
+    from surfkf.cycle_kernel import prepare, smooth
+    from surfkf.jit import unsigned
+
+    rng = np.random.default_rng(3)
+    A = sp.random(60, 60, density=0.1, random_state=4) + sp.diags(rng.uniform(2.0, 3.0, 60))
+    A = sp.csr_matrix(A + A.T)
+    A.sort_indices()
+    A.data[A.indptr[7]:A.indptr[8]][A.indices[A.indptr[7]:A.indptr[8]] == 7] = 0.0  # a zero diagonal, stored
+    b = rng.standard_normal(60)
+    ref = np.zeros(60)
+    amg_core.gauss_seidel(A.indptr, A.indices, A.data, ref, b, 0, 60, 1)
+    amg_core.gauss_seidel(A.indptr, A.indices, A.data, ref, b, 59, -1, -1)
+    ptr, idx = unsigned(A.indptr), unsigned(A.indices)
+    val, dinv = prepare(ptr, idx, A.data, 1.0, np.float64)
+    x = np.zeros(60)
+    smooth(ptr, idx, val, dinv, x, b)
+    assert dinv[7] == 0.0 and x[7] == 0.0
+    np.testing.assert_allclose(x, ref, rtol=1e-13, atol=1e-13)
+
+
+def test_unsigned_views_share_memory_and_refuse_other_types():
+    from surfkf.jit import unsigned
+
+    a = np.arange(5, dtype=np.int32)
+    u = unsigned(a)
+    assert u.dtype == np.uint32 and np.shares_memory(u, a)
+    assert unsigned(np.arange(3, dtype=np.int64)).dtype == np.uint64
+    with pytest.raises(TypeError, match="int32 or int64"):
+        unsigned(np.arange(3.0))
