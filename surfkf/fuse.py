@@ -37,7 +37,7 @@ import scipy.sparse as sp
 
 from .dynamics import LagrangianDynamics, relaxation_damping
 from .errors import InputError
-from .kalman import InformationKalmanFilter, memory_model, update_solver
+from .kalman import InformationKalmanFilter, memory_model, prior_pattern, update_solver
 from .measurements import point_to_plane_terms, spring_terms
 from .projective import MIN_COS, SAMPLES_PER_FACE
 from .prior import prior_order, prior_stiffness, smoothness_weight
@@ -298,7 +298,8 @@ class Fuser:
         # space (rigid motions in offset space) before data arrive.
         s0 = 1e-9 * info_density * self.template.vertex_areas
         self.kf = InformationKalmanFilter(K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
-                                          elements=self.template.F, **self._solver_options)
+                                          elements=self.template.F, element_positions=self._element_pos,
+                                          **self._solver_options)
         # The hierarchy of a data-independent matrix (prior plus the typical data information
         # per vertex, _prepare_matrix), built at unit density: a resumed run takes the same one.
         unit = self._unit_solver or self._unit_hierarchy()
@@ -316,8 +317,14 @@ class Fuser:
         The prior's weight, its split between prior and dynamics (:func:`memory_model`) and the
         typical data diagonal are all proportional to the density the first frame sets.
         """
+        from .normal_equations import element_positions
+
         st = self.settings
         K_s1 = memory_model((smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr(), st.memory)[0]
+        # where the triangles' rows land in the filter's pattern (K_s's, at any scale), found here
+        # rather than in the first frame; the filter checks them (a 'rest' K_s = 0 has none)
+        pos = element_positions(self.template.F, prior_pattern(K_s1))
+        self._element_pos = pos if pos.size and pos.min() >= 0 else None
         return update_solver(self._prepare_matrix(K_s1, 1.0), K_s1, **self._solver_options)
 
     def _near_null(self) -> dict:

@@ -246,6 +246,28 @@ def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(sq)))
 
 
+def _positions_fit(pos, E, Kd) -> bool:
+    """Whether ``pos[e, a k + b]`` is the position of ``(E[e, a], E[e, b])`` in ``Kd``, for all."""
+    t, k = E.shape
+    if pos.size and (pos.min() < 0 or pos.max() >= Kd.nnz):
+        return False
+    for a in range(k):
+        lo, hi = Kd.indptr[E[:, a]], Kd.indptr[E[:, a] + 1]
+        for b in range(k):
+            p = pos[:, a * k + b]
+            if not ((p >= lo) & (p < hi) & (Kd.indices[p] == E[:, b])).all():
+                return False
+    return True
+
+
+def prior_pattern(K_s) -> sp.csr_matrix:
+    """``K_s + I`` as sorted csr: the pattern :class:`InformationKalmanFilter` puts every update
+    matrix on (before rows outside it widen it); ``elements``' positions are taken on it."""
+    Kd = (_as_stiffness(K_s, "K_s") + sp.identity(K_s.shape[0], format="csr")).tocsr()
+    Kd.sort_indices()
+    return Kd
+
+
 def _lump(W: sp.spmatrix, rule: str) -> np.ndarray:
     """Diagonal surrogate of an information matrix ``W``: row sums of ``|W|`` or the diagonal."""
     if rule == "diagonal":
@@ -286,6 +308,11 @@ class InformationKalmanFilter:
         ``H^T R^-1 H`` through each element's positions, found once
         (:func:`surfkf.normal_equations.information_on_elements`), instead of searching the
         pattern every frame; the result is the same.
+    element_positions : (t, k * k) int, optional
+        ``elements``' positions found beforehand
+        (:func:`surfkf.normal_equations.element_positions` on :func:`prior_pattern` of a
+        matrix with ``K_s``'s pattern, e.g. ``K_s`` at another scale); checked on first use,
+        and found again if they do not fit.
     **solver_options
         Forwarded to :class:`surfkf.solve.MapSolver` for the update solve (``method``, ``order``,
         ``coordinates``, ``rtol``, ``maxiter``, ``strict``, ``direct_threshold``: default
@@ -323,6 +350,7 @@ class InformationKalmanFilter:
         v0=None,
         velocity_information=1.0,
         elements=None,
+        element_positions=None,
         **solver_options,
     ):
         self.K_s = _as_stiffness(K_s, "K_s")
@@ -337,6 +365,15 @@ class InformationKalmanFilter:
                 raise InputError(f"elements: node indices must lie in [0, {n})")
             self._elements = np.ascontiguousarray(E, dtype=np.int64)
         self._element_pos = None  # (pattern, positions) once an update names its rows' elements
+        self._given_pos = None
+        if element_positions is not None:
+            if self._elements is None:
+                raise InputError("element_positions: given without elements")
+            pos = np.asarray(element_positions)
+            t, k = self._elements.shape
+            if pos.shape != (t, k * k) or not np.issubdtype(pos.dtype, np.integer):
+                raise InputError(f"element_positions: expected ({t}, {k * k}) integers, got {pos.dtype} of shape {pos.shape}")
+            self._given_pos = np.ascontiguousarray(pos, dtype=np.int64)
         self._Kd = None  # K_s with explicit diagonal, built on the first sparse update
         self._Kd_fixed = False  # True once widening it was refused (see _widen_pattern)
         if dynamics is not None and not isinstance(dynamics, LagrangianDynamics):
@@ -629,8 +666,7 @@ class InformationKalmanFilter:
     def _prior_pattern(self) -> sp.csr_matrix:
         """``K_s`` with an explicit diagonal, sorted (built once): the pattern of every update matrix."""
         if self._Kd is None:
-            Kd = (self.K_s + sp.identity(self.n, format="csr")).tocsr()
-            Kd.sort_indices()
+            Kd = prior_pattern(self.K_s)
             row = np.repeat(np.arange(self.n), np.diff(Kd.indptr))
             self._Kd_pos = np.flatnonzero(Kd.indices == row)
             self._Kd, self._Kd_diag, self._Kd_nnz0 = Kd, self.K_s.diagonal().copy(), Kd.nnz
@@ -699,7 +735,9 @@ class InformationKalmanFilter:
         Kd = self._prior_pattern()
         if self._element_pos is not None and self._element_pos[0] is Kd:
             return self._element_pos[1]
-        pos = element_positions(self._elements, Kd)
+        pos, self._given_pos = self._given_pos, None
+        if pos is None or not _positions_fit(pos, self._elements, Kd):
+            pos = element_positions(self._elements, Kd)
         if pos.size and pos.min() < 0 and not self._Kd_fixed:  # couplings K_s leaves out
             t, k = self._elements.shape
             E = sp.csr_matrix((np.ones(t * k), self._elements.ravel(), np.arange(0, t * k + 1, k)), shape=(t, self.n))

@@ -250,3 +250,30 @@ def test_filter_updates_naming_their_elements_equal_those_without(monkeypatch, g
         InformationKalmanFilter(K, None, np.zeros(n), elements=F + n)
     with pytest.raises(InputError, match="elements"):
         InformationKalmanFilter(K, None, np.zeros(n), elements=F.astype(float))
+
+
+def test_element_positions_found_beforehand_are_checked_and_used(monkeypatch):
+    from surfkf.kalman import prior_pattern
+
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(8)
+    H, f = _face_rows(F, n, 300, rng)
+    ri, d = rng.uniform(0.5, 2.0, 300), rng.normal(size=300)
+    good = ne.element_positions(F, prior_pattern(2.0 * K))  # another scale, the same pattern
+    found = []
+    real = ne.element_positions
+    monkeypatch.setattr(ne, "element_positions", lambda *a: found.append(1) or real(*a))
+    means = []
+    for pos in (good, np.roll(good, 1, axis=0), None):  # right, wrong (found again), absent
+        kf = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct",
+                                     elements=F, element_positions=pos)
+        kf.update(H, ri, d, element=f)
+        means.append(kf.mean)
+    assert found == [1, 1]  # only the wrong and the absent table were searched for
+    np.testing.assert_array_equal(means[0], means[1])
+    np.testing.assert_array_equal(means[0], means[2])
+    with pytest.raises(InputError, match="element_positions"):
+        InformationKalmanFilter(K, None, np.zeros(n), elements=F, element_positions=good[:, :4])
+    with pytest.raises(InputError, match="without elements"):
+        InformationKalmanFilter(K, None, np.zeros(n), element_positions=good)

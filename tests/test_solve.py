@@ -575,3 +575,46 @@ def test_unsigned_views_share_memory_and_refuse_other_types():
     assert unsigned(np.arange(3, dtype=np.int64)).dtype == np.uint64
     with pytest.raises(TypeError, match="int32 or int64"):
         unsigned(np.arange(3.0))
+
+
+def test_galerkin_products_on_a_fixed_pattern_are_the_sparse_products():
+    from surfkf.solve import GalerkinProduct
+
+    K, H, d, X, rng = _problem(n=40, order=2)
+    A, _ = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A, method="sa", order=2, coordinates=X)
+    lv = s.ml.levels[0]
+    prod = GalerkinProduct(lv.A, lv.R, lv.P)
+    for seed in range(3):  # new values on the same pattern, some of them zero
+        A2 = lv.A.copy()
+        A2.data = np.random.default_rng(seed).normal(size=A2.nnz) * (np.arange(A2.nnz) % 5 > 0)
+        got = prod(A2)
+        ref = (lv.R @ A2 @ lv.P).tocsr()
+        assert got.has_sorted_indices and got.shape == ref.shape
+        np.testing.assert_allclose(got.toarray(), ref.toarray(), rtol=1e-13, atol=1e-13 * np.abs(ref.data).max())
+    other = (lv.A + sp.eye(lv.A.shape[0], k=7)).tocsr()  # a wider pattern
+    assert not prod.matches(other)
+    with pytest.raises(InputError, match="pattern"):
+        prod(other)
+
+
+def test_updates_take_fixed_pattern_products_once_a_pattern_repeats():
+    from surfkf.solve import GalerkinProduct
+
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    s = MapSolver(A, method="sa", order=2, coordinates=X, fixed=K)
+    for k in range(3):
+        Ak, bk = map_system(K, H, rng.uniform(0.5, 2.0, H.shape[0]), d)
+        lumped = np.asarray(abs(Ak - K).sum(axis=1)).ravel()
+        s.update(Ak, lumped=lumped)
+        levels = s.ml.levels
+        for i in range(1, len(levels) - 1):
+            ref = (levels[i].R @ levels[i].A @ levels[i].P).toarray()
+            np.testing.assert_allclose(levels[i + 1].A.toarray(), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+        kinds = {type(p).__name__ for p in s._products.values()}
+        assert kinds == ({"tuple"} if k == 0 else {"GalerkinProduct"})  # scipy once, then the patterns' product
+        x, info = s.solve(bk, rtol=1e-10)
+        assert info.converged and np.linalg.norm(Ak @ x - bk) <= 1e-9 * np.linalg.norm(bk)
+    scaled = s.scaled(4.0)
+    assert scaled._products is not s._products and all(isinstance(p, GalerkinProduct) for p in scaled._products.values())
