@@ -76,29 +76,27 @@ def pattern_positions(Ap, Ai, Zp, Zi):
 
 
 @compiled
+def _product_on_pattern(Lp, Li, Lx, Mp, Mi, Mx, Op, Oi, acc):
+    """``L M``'s values on its pattern ``(Op, Oi)``, row by row (``acc``: zeros, left zero)."""
+    out = np.empty(Oi.size)
+    for a in range(Lp.size - 1):
+        for p in range(Lp[a], Lp[a + 1]):
+            v = Lx[p]
+            for q in range(Mp[Li[p]], Mp[Li[p] + 1]):
+                acc[Mi[q]] += v * Mx[q]
+        for t in range(Op[a], Op[a + 1]):
+            out[t] = acc[Oi[t]]
+            acc[Oi[t]] = 0.0
+    return out
+
+
+@compiled
 def triple_product(Ap, Ai, Ax, Pp, Pi, Px, Rp, Ri, Rx, Bp, Bi, Cp, Ci, nc):
     """``R A P``'s values on its pattern ``(Cp, Ci)``, through ``B = A P`` on ``(Bp, Bi)``.
 
     The numeric half of a sparse product (Gustavson's, with a dense accumulator of the ``nc``
     coarse columns): the patterns, which hold every structural product, are the caller's.
     """
-    Bx = np.empty(Bi.size)
     acc = np.zeros(nc)
-    for a in range(Ap.size - 1):  # B = A P, row by row
-        for p in range(Ap[a], Ap[a + 1]):
-            v = Ax[p]
-            for q in range(Pp[Ai[p]], Pp[Ai[p] + 1]):
-                acc[Pi[q]] += v * Px[q]
-        for t in range(Bp[a], Bp[a + 1]):
-            Bx[t] = acc[Bi[t]]
-            acc[Bi[t]] = 0.0
-    Cx = np.empty(Ci.size)
-    for i in range(Rp.size - 1):  # C = R B
-        for p in range(Rp[i], Rp[i + 1]):
-            v = Rx[p]
-            for t in range(Bp[Ri[p]], Bp[Ri[p] + 1]):
-                acc[Bi[t]] += v * Bx[t]
-        for t in range(Cp[i], Cp[i + 1]):
-            Cx[t] = acc[Ci[t]]
-            acc[Ci[t]] = 0.0
-    return Cx
+    Bx = _product_on_pattern(Ap, Ai, Ax, Pp, Pi, Px, Bp, Bi, acc)
+    return _product_on_pattern(Rp, Ri, Rx, Bp, Bi, Bx, Cp, Ci, acc)
