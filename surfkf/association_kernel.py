@@ -43,7 +43,7 @@ def _doubled_normal(V, i0, i1, i2):
 
 
 @compiled
-def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, pattern, bilinear, min_cos):
+def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, pattern, bilinear, min_cos, points):
     """Rows of :func:`surfkf.projective.projective_association` (inputs validated by the caller).
 
     Parameters
@@ -65,6 +65,9 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     pattern : (k, 3) float64
         Barycentric samples per triangle.
     bilinear : bool
+    points : bool
+        Whether to return ``sample``, ``S`` and ``P`` (empty otherwise: the filter needs only
+        ``H``, ``r`` and the weights, and writing them was 1/6 of the loop at 40k vertices).
 
     Returns
     -------
@@ -100,9 +103,10 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
             n_front += 1
     cap = n_front * k
     face = np.empty(cap, np.int64)
-    sample = np.empty(cap, np.int64)
-    S = np.empty((cap, 3))
-    P = np.empty((cap, 3))
+    kept = cap if points else 0
+    sample = np.empty(kept, np.int64)
+    S = np.empty((kept, 3))
+    P = np.empty((kept, 3))
     sig = np.empty(cap)
     pixels = np.empty(cap)
     r = np.empty(cap)
@@ -122,11 +126,15 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
         fd0 = Nd[i0, 0] * fnx + Nd[i0, 1] * fny + Nd[i0, 2] * fnz
         fd1 = Nd[i1, 0] * fnx + Nd[i1, 1] * fny + Nd[i1, 2] * fnz
         fd2 = Nd[i2, 0] * fnx + Nd[i2, 1] * fny + Nd[i2, 2] * fnz
+        # the corners once per triangle, not once per sample
+        v0x, v0y, v0z = V[i0, 0], V[i0, 1], V[i0, 2]
+        v1x, v1y, v1z = V[i1, 0], V[i1, 1], V[i1, 2]
+        v2x, v2y, v2z = V[i2, 0], V[i2, 1], V[i2, 2]
         for j in range(k):
             b0, b1, b2 = pattern[j, 0], pattern[j, 1], pattern[j, 2]
-            sx = V[i0, 0] * b0 + V[i1, 0] * b1 + V[i2, 0] * b2
-            sy = V[i0, 1] * b0 + V[i1, 1] * b1 + V[i2, 1] * b2
-            sz = V[i0, 2] * b0 + V[i1, 2] * b1 + V[i2, 2] * b2
+            sx = v0x * b0 + v1x * b1 + v2x * b2
+            sy = v0y * b0 + v1y * b1 + v2y * b2
+            sz = v0z * b0 + v1z * b1 + v2z * b2
             dx, dy, dz = sx - c[0], sy - c[1], sz - c[2]
             X0 = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz  # R^T (s - c)
             X1 = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
@@ -167,13 +175,15 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
             if gx * gx + gy * gy + gz * gz > g2:
                 continue
             face[m] = f
-            sample[m] = j
-            S[m, 0], S[m, 1], S[m, 2] = sx, sy, sz
-            P[m, 0], P[m, 1], P[m, 2] = sx + gx, sy + gy, sz + gz
+            if points:
+                sample[m] = j
+                S[m, 0], S[m, 1], S[m, 2] = sx, sy, sz
+                P[m, 0], P[m, 1], P[m, 2] = sx + gx, sy + gy, sz + gz
             sig[m] = sig_img[vi, ui] if per_image else sigma
             pixels[m] = pix0 * dbl * (fnx * (c[0] - sx) + fny * (c[1] - sy) + fnz * (c[2] - sz)) * inv * inv * inv
             r[m] = fnx * gx + fny * gy + fnz * gz
             hv[m, 0], hv[m, 1], hv[m, 2] = b0 * fd0, b1 * fd1, b2 * fd2
             cols[m, 0], cols[m, 1], cols[m, 2] = i0, i1, i2
             m += 1
-    return n_cand, face[:m], sample[:m], S[:m], P[:m], sig[:m], pixels[:m], r[:m], hv[:m], cols[:m]
+    mp = m if points else 0
+    return n_cand, face[:m], sample[:mp], S[:mp], P[:mp], sig[:m], pixels[:m], r[:m], hv[:m], cols[:m]

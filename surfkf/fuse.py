@@ -492,7 +492,8 @@ class Fuser:
         g = as_positive(gate, "gate") if gate is not None else max(GATE_SIGMAS * s_ref, GATE_EDGES * self.edge)
 
         def associate(mesh):  # surfkf.projective.projective_association, inputs validated above
-            return _associate(mesh.V, mesh.F, self.N, D, intrinsics, T, sigma, g, pattern, bool(bilinear), MIN_COS)
+            return _associate(mesh.V, mesh.F, self.N, D, intrinsics, T, sigma, g, pattern, bool(bilinear), MIN_COS,
+                              points=False)
 
         first = []  # the template's association, which the first linearization repeats (u = 0)
         if self.kf is None and n_returns:

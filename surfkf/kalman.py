@@ -263,7 +263,11 @@ def _positions_fit(pos, E, Kd) -> bool:
 def prior_pattern(K_s) -> sp.csr_matrix:
     """``K_s + I`` as sorted csr: the pattern :class:`InformationKalmanFilter` puts every update
     matrix on (before rows outside it widen it); ``elements``' positions are taken on it."""
-    Kd = (_as_stiffness(K_s, "K_s") + sp.identity(K_s.shape[0], format="csr")).tocsr()
+    return _with_diagonal(_as_stiffness(K_s, "K_s"))
+
+
+def _with_diagonal(K: sp.csr_matrix) -> sp.csr_matrix:
+    Kd = (K + sp.identity(K.shape[0], format="csr")).tocsr()
     Kd.sort_indices()
     return Kd
 
@@ -666,7 +670,7 @@ class InformationKalmanFilter:
     def _prior_pattern(self) -> sp.csr_matrix:
         """``K_s`` with an explicit diagonal, sorted (built once): the pattern of every update matrix."""
         if self._Kd is None:
-            Kd = prior_pattern(self.K_s)
+            Kd = _with_diagonal(self.K_s)  # validated at construction
             row = np.repeat(np.arange(self.n), np.diff(Kd.indptr))
             self._Kd_pos = np.flatnonzero(Kd.indices == row)
             self._Kd, self._Kd_diag, self._Kd_nnz0 = Kd, self.K_s.diagonal().copy(), Kd.nnz

@@ -67,7 +67,8 @@ class DepthAssociation:
     face : (m,) int64
         Triangle of each sample.
     bary : (m, 3) float64
-        Barycentric coordinates of each sample in its triangle.
+        Barycentric coordinates of each sample in its triangle (``None`` on the fuser's
+        internal path, which does not need them, nor ``samples`` and ``points``).
     samples : (m, 3) float64
         Sample positions ``s`` on the surface (world frame).
     points : (m, 3) float64
@@ -301,8 +302,10 @@ def depth_noise(sigma, depth):
     return sig_img
 
 
-def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> DepthAssociation:
+def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos, points=True) -> DepthAssociation:
     """:func:`projective_association` on validated inputs (``sigma`` a float or an image).
+
+    ``points=False`` (the fuser's path) leaves ``bary``, ``samples`` and ``points`` out (``None``).
 
     The loop is compiled (:func:`surfkf.association_kernel.associate_rows`), imported here so
     that work without depth images does not load it.
@@ -321,7 +324,7 @@ def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> De
     n_cand, face, sample, S, P, sig, pixels, r, hv, cols = associate_rows(
         ro(V), ro(F, np.int64), ro(Nd), ro(D), float(K.fx), float(K.fy), float(K.cx), float(K.cy), ro(T[:3, :3]),
         ro(T[:3, 3]), sig_img, 1.0 if sig_img.size else float(sigma), float(gate), ro(pattern), bool(bilinear),
-        float(min_cos))
+        float(min_cos), bool(points))
     if (sig <= 0).any():
         raise InputError("sigma: the noise image must be positive wherever there is a return")
     m = face.size
@@ -329,4 +332,6 @@ def _associate(V, F, Nd, D, K, T, sigma, gate, pattern, bilinear, min_cos) -> De
     idx = np.int32 if 3 * m < 2**31 else np.int64
     H = sp.csr_matrix((hv.ravel(), cols.ravel().astype(idx, copy=False), np.arange(0, 3 * m + 1, 3, dtype=idx)),
                       shape=(m, n))
+    if not points:
+        return DepthAssociation(Measurement(H, 1.0 / sig**2, r), face, None, None, None, sig, pixels, int(n_cand))
     return DepthAssociation(Measurement(H, 1.0 / sig**2, r), face, pattern[sample], S, P, sig, pixels, int(n_cand))

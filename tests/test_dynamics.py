@@ -267,9 +267,17 @@ def test_invalid_parameters_raise(kwargs, match):
 
 def test_invalid_matrices_and_steps_raise():
     K = snake_stiffness(6).tolil()
-    K[0, 1] += 1.0  # not symmetric
+    K[0, 1] += 1.0  # not symmetric, on a symmetric pattern
     with pytest.raises(InputError, match="symmetric"):
         LagrangianDynamics(K.tocsr(), damping=1.0)
+    K = snake_stiffness(6).tolil()
+    K[0, 3] = 1e-3  # an entry on one side only
+    with pytest.raises(InputError, match="symmetric"):
+        LagrangianDynamics(K.tocsr(), damping=1.0)
+    K = sp.csr_matrix(snake_stiffness(6))  # row 5 couples 0, 4, 5
+    Z = sp.csr_matrix((np.r_[K.data, 0.0], np.r_[K.indices, 2], np.r_[K.indptr[:-1], K.nnz + 1]), shape=K.shape)
+    assert Z.nnz == K.nnz + 1 and Z[5, 2] == 0.0
+    LagrangianDynamics(Z, damping=1.0)  # a stored zero on one side only: symmetric all the same
     with pytest.raises(InputError, match="K_F"):
         LagrangianDynamics(np.eye(3), damping=1.0)
     dyn = LagrangianDynamics(snake_stiffness(6), damping=1.0)

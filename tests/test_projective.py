@@ -354,3 +354,19 @@ def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_fr
     # there; a setup that is really different (pyamg's absolute tolerance) ends 1.6e-2 away
     rms = np.sqrt(np.mean(ref.offsets**2))
     assert np.sqrt(np.mean((fu.offsets - ref.offsets) ** 2)) <= 1e-7 * rms
+
+
+def test_the_fusers_lean_association_has_the_same_rows():
+    from surfkf.projective import _associate, as_depth_image
+
+    V, F = blob(4)
+    seq = static_sequence(V, F, n_views=1, intrinsics=Intrinsics.from_fov(160, 120, 40.0), sigma=1e-3, rng=5)
+    fr = seq.frames[0]
+    mesh = TriMesh(V, F)
+    args = (mesh.V, mesh.F, mesh.vertex_normals, as_depth_image(fr.scan.depth, fr.camera.intrinsics),
+            fr.camera.intrinsics, fr.camera.pose, 1e-3, 0.01, face_sample_pattern(4), True, MIN_COS)
+    full, lean = _associate(*args), _associate(*args, points=False)
+    assert full.m == lean.m > 100 and lean.samples is None and lean.points is None and lean.bary is None
+    for a, b in ((full.face, lean.face), (full.sigma, lean.sigma), (full.pixels, lean.pixels),
+                 (full.measurement.r, lean.measurement.r), (full.measurement.H.toarray(), lean.measurement.H.toarray())):
+        np.testing.assert_array_equal(a, b)
