@@ -112,6 +112,10 @@ EMPTY_COLUMN = 1e-4
 #: :func:`pcg` recomputes the residual from ``A`` every this many iterations.
 PCG_RECOMPUTE = 8
 
+#: :meth:`MapSolver.solve` at ``rtol`` of at least this judges convergence by CG's recurrence
+#: residual; tighter, by ``b - A x`` recomputed (one more product).
+RECURRENCE_RTOL = 1e-6
+
 
 @dataclass
 class SolveInfo:
@@ -592,7 +596,8 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
         return z.copy() if np.shares_memory(z, r) else z  # r is updated in place below
 
     x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
-    r = b - A @ x
+    # a zero guess (the filter's warm start when the state is the prediction) needs no product
+    r = b.copy() if x0 is None or not x.any() else b - A @ x
     tol = rtol * (np.linalg.norm(b) or 1.0)
     res = [float(np.linalg.norm(r))]
     if res[0] <= tol:
@@ -974,7 +979,9 @@ class MapSolver:
             X[:, k] = xk
             residuals = [r / bn for r in res]
             total_it += max(len(res) - 1, 0)
-            rk = float(np.linalg.norm(bk - self.A @ xk) / bn)
+            # the recurrence residual drifts from b - A x by rounding (~1e-16 cond |x|): at loose
+            # tolerances it decides convergence as well, without another product
+            rk = res[-1] / bn if tol >= RECURRENCE_RTOL else float(np.linalg.norm(bk - self.A @ xk) / bn)
             worst = rk if np.isnan(rk) else max(worst, rk)
             if not rk <= 10 * tol:  # NaN is not convergence
                 converged = False
