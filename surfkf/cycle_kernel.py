@@ -24,27 +24,33 @@ import numpy as np
 
 from .jit import compiled
 
-__all__ = ["prepare", "smooth", "restrict_residual", "correct_smooth"]
+__all__ = ["prepare", "smooth_restrict", "correct_smooth"]
 
 
 @compiled
-def _prepare(ptr, idx, data, c, val, dinv):
+def _prepare(ptr, idx, data, c, val, dinv, diag, split):
     for i in range(ptr.size - 1):
         d = 0.0
+        first = ptr[i + 1]
         for p in range(ptr[i], ptr[i + 1]):
             v = data[p] * c
             val[p] = v
-            if idx[p] == i:
+            j = idx[p]
+            if j == i:
                 d += v  # duplicates are summed, as in a product
+            if j >= i and first == ptr[i + 1]:
+                first = p
         dinv[i] = 1.0 / d if d > 0.0 else 0.0
+        diag[i] = d
+        split[i] = first
 
 
 def prepare(ptr, idx, data, c: float, dtype):
-    """``c A``'s values in ``dtype`` and the inverses of its diagonal.
+    """``c A``'s values in ``dtype``, its diagonal and inverse diagonal, where each row's lower part ends.
 
     Parameters
     ----------
-    ptr, idx : unsigned csr index arrays (:func:`surfkf.jit.unsigned`)
+    ptr, idx : unsigned csr index arrays (:func:`surfkf.jit.unsigned`), sorted rows
     data : (nnz,) float64
     c : float
         Scale (a power of two: exact).
@@ -56,11 +62,53 @@ def prepare(ptr, idx, data, c: float, dtype):
     dinv : (n,) dtype
         0 where ``a_ii <= 0``, so a sweep leaves that row alone (pyamg skips a zero diagonal;
         an SPD matrix has none).
+    diag : (n,) dtype
+    split : (n,) same type as ``ptr``
+        Row ``i``'s entries left of the diagonal are ``ptr[i]:split[i]``.
     """
+    n = ptr.shape[0] - 1
     val = np.empty(data.shape[0], dtype=dtype)
-    dinv = np.empty(ptr.shape[0] - 1, dtype=dtype)
-    _prepare(ptr, idx, np.ascontiguousarray(data, dtype=np.float64), float(c), val, dinv)
-    return val, dinv
+    dinv, diag = np.empty(n, dtype=dtype), np.empty(n, dtype=dtype)
+    split = np.empty(n, dtype=ptr.dtype)
+    _prepare(ptr, idx, np.ascontiguousarray(data, dtype=np.float64), float(c), val, dinv, diag, split)
+    return val, dinv, diag, split
+
+
+@compiled
+def smooth_restrict(ptr, idx, val, dinv, diag, split, x, b, pptr, pidx, pval, bc):
+    """Symmetric Gauss-Seidel on ``A x = b`` from ``x = 0`` (``x`` overwritten), then ``bc = P^T (b - A x)``.
+
+    Two passes over the matrix where a sweep from zero, a sweep back and the residual take
+    three: the forward sweep from zero reads only the entries left of the diagonal (those on
+    the right multiply zeros), and the residual after the backward sweep is
+    ``r_i = (s_i - a_ii d_i) - sum_{j<i} a_ij d_j`` with ``d`` the backward sweep's changes
+    and ``s_i`` row ``i``'s residual when it was swept (the row was then solved; only its left
+    neighbours moved after it), again the left entries only.
+    """
+    n = ptr.size - 1
+    for i in range(n):  # forward from zero
+        s = b[i]
+        for p in range(ptr[i], split[i]):
+            s -= val[p] * x[idx[p]]
+        x[i] = s * dinv[i]
+    d = np.empty_like(x)
+    e = np.empty_like(x)
+    for k in range(n):  # backward
+        i = n - 1 - k
+        s = b[i]
+        for p in range(ptr[i], ptr[i + 1]):
+            s -= val[p] * x[idx[p]]
+        di = s * dinv[i]
+        x[i] += di
+        d[i] = di
+        e[i] = s - diag[i] * di  # what remains of row i once solved (rounding; s if left alone)
+    bc[:] = 0.0
+    for i in range(n):
+        r = e[i]
+        for p in range(ptr[i], split[i]):
+            r -= val[p] * d[idx[p]]
+        for q in range(pptr[i], pptr[i + 1]):
+            bc[pidx[q]] += pval[q] * r
 
 
 @compiled
@@ -77,24 +125,6 @@ def _sweeps(ptr, idx, val, dinv, x, b):
         for p in range(ptr[i], ptr[i + 1]):
             s -= val[p] * x[idx[p]]
         x[i] += s * dinv[i]
-
-
-@compiled
-def smooth(ptr, idx, val, dinv, x, b):
-    """Symmetric Gauss-Seidel on ``A x = b`` in place: one forward and one backward sweep."""
-    _sweeps(ptr, idx, val, dinv, x, b)
-
-
-@compiled
-def restrict_residual(ptr, idx, val, x, b, pptr, pidx, pval, bc):
-    """``bc = P^T (b - A x)`` (``bc`` overwritten), without storing the residual."""
-    bc[:] = 0.0
-    for i in range(ptr.size - 1):
-        s = b[i]
-        for p in range(ptr[i], ptr[i + 1]):
-            s -= val[p] * x[idx[p]]
-        for q in range(pptr[i], pptr[i + 1]):
-            bc[pidx[q]] += pval[q] * s
 
 
 @compiled

@@ -505,14 +505,14 @@ class VCycle:
         for lv in levels[:-1]:
             A = _sorted_csr(lv.A)
             ptr, idx = unsigned(A.indptr), unsigned(A.indices)
-            val, dinv = prepare(ptr, idx, A.data, self._c, self.dtype)
+            val, dinv, diag, split = prepare(ptr, idx, A.data, self._c, self.dtype)
             src, cp = old.get(id(lv.P), (None, None))
             if src is not lv.P:
                 P = _sorted_csr(lv.P)
                 cp = (unsigned(P.indptr), unsigned(P.indices), np.ascontiguousarray(P.data, dtype=self.dtype),
                       int(P.shape[1]))
             self._sources.append((lv.P, cp))
-            self._levels.append((ptr, idx, val, dinv) + cp)
+            self._levels.append((ptr, idx, val, dinv, diag, split) + cp)
         Ac = levels[-1].A * self._c
         self._dense = None
         if Ac.shape[0] <= DENSE_COARSE:
@@ -546,20 +546,19 @@ class VCycle:
         return x.astype(np.float64) * (scale * self._c)
 
     def _cycle(self, b) -> np.ndarray:
-        from .cycle_kernel import correct_smooth, restrict_residual, smooth
+        from .cycle_kernel import correct_smooth, smooth_restrict
 
         # down: smooth from zero, restrict the residual; up: correct and smooth again
         xs, bs = [], [b]
-        for ptr, idx, val, dinv, pptr, pidx, pval, nc in self._levels:
-            x = np.zeros(ptr.shape[0] - 1, dtype=self.dtype)
-            smooth(ptr, idx, val, dinv, x, bs[-1])
+        for ptr, idx, val, dinv, diag, split, pptr, pidx, pval, nc in self._levels:
+            x = np.empty(ptr.shape[0] - 1, dtype=self.dtype)
             bc = np.empty(nc, dtype=self.dtype)
-            restrict_residual(ptr, idx, val, x, bs[-1], pptr, pidx, pval, bc)
+            smooth_restrict(ptr, idx, val, dinv, diag, split, x, bs[-1], pptr, pidx, pval, bc)
             xs.append(x)
             bs.append(bc)
         xc = self._coarse(bs[-1])
         for k in range(len(self._levels) - 1, -1, -1):
-            ptr, idx, val, dinv, pptr, pidx, pval, _ = self._levels[k]
+            ptr, idx, val, dinv, _, _, pptr, pidx, pval, _ = self._levels[k]
             correct_smooth(pptr, pidx, pval, xc, ptr, idx, val, dinv, xs[k], bs[k])
             xc = xs[k]
         return xc

@@ -283,11 +283,12 @@ def test_vcycle_reuses_the_transfers_copies_after_an_update():
     assert after is not before
     assert len(before._levels) == len(after._levels) >= 1
     for lb, la in zip(before._levels, after._levels):
-        # (ptr, idx, val, dinv, P's ptr, idx, val, columns): unchanged transfers, the same float32 copies
-        assert all(x is y for x, y in zip(lb[4:7], la[4:7]))
+        # (ptr, idx, val, dinv, diag, split, P's ptr, idx, val, columns): unchanged transfers, the
+        # same float32 copies
+        assert all(x is y for x, y in zip(lb[6:9], la[6:9]))
     assert not np.array_equal(before._levels[0][2], after._levels[0][2])
     fresh = VCycle(s.ml.levels, dtype=np.float64, previous=after)  # another precision: new copies
-    assert fresh._levels[0][6].dtype == np.float64 and fresh._levels[0][6] is not after._levels[0][6]
+    assert fresh._levels[0][8].dtype == np.float64 and fresh._levels[0][8] is not after._levels[0][8]
     # a cycle that fell back to float64 (what VCycle does when float32 overflows) stays there
     after.dtype = np.dtype(np.float64)
     after._build(None)
@@ -546,7 +547,7 @@ def test_the_compiled_vcycle_is_the_reference_cycle(order):
 def test_the_compiled_sweep_skips_rows_without_a_positive_diagonal():
     from pyamg import amg_core
 
-    from surfkf.cycle_kernel import prepare, smooth
+    from surfkf.cycle_kernel import correct_smooth, prepare
     from surfkf.jit import unsigned
 
     rng = np.random.default_rng(3)
@@ -559,11 +560,22 @@ def test_the_compiled_sweep_skips_rows_without_a_positive_diagonal():
     amg_core.gauss_seidel(A.indptr, A.indices, A.data, ref, b, 0, 60, 1)
     amg_core.gauss_seidel(A.indptr, A.indices, A.data, ref, b, 59, -1, -1)
     ptr, idx = unsigned(A.indptr), unsigned(A.indices)
-    val, dinv = prepare(ptr, idx, A.data, 1.0, np.float64)
+    val, dinv, diag, split = prepare(ptr, idx, A.data, 1.0, np.float64)
     x = np.zeros(60)
-    smooth(ptr, idx, val, dinv, x, b)
+    empty = np.zeros(1, dtype=np.uint32)  # no correction: P with no entries
+    correct_smooth(np.zeros(61, dtype=np.uint32), empty, np.zeros(1), np.zeros(1), ptr, idx, val, dinv, x, b)
     assert dinv[7] == 0.0 and x[7] == 0.0
     np.testing.assert_allclose(x, ref, rtol=1e-13, atol=1e-13)
+    # the same sweeps from zero with the residual restricted, formed from the sweeps' changes
+    from surfkf.cycle_kernel import smooth_restrict
+
+    P = sp.random(60, 9, density=0.3, random_state=5, format="csr")
+    P.sort_indices()
+    x2, bc = np.full(60, np.nan), np.full(9, np.nan)  # overwritten, not read
+    smooth_restrict(ptr, idx, val, dinv, diag, split, x2, b, unsigned(P.indptr), unsigned(P.indices), P.data, bc)
+    np.testing.assert_allclose(x2, ref, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(bc, P.T @ (b - A @ ref), rtol=1e-12, atol=1e-12)
+    assert abs((b - A @ ref)[7]) > 0.1  # the row left alone keeps its residual
 
 
 def test_unsigned_views_share_memory_and_refuse_other_types():
