@@ -1,21 +1,26 @@
 """Compiled level operations of :class:`surfkf.solve.VCycle`: smoothing, residual, transfers.
 
-One level of a V-cycle is a symmetric Gauss-Seidel sweep, the residual restricted to the next
-level, and, on the way up, the coarse correction followed by a second sweep.  Written as three
-loops over the level's csr arrays they replace pyamg's two ``gauss_seidel`` calls per sweep and
-scipy's three mat-vecs: the sweep is 1.4-1.7x faster than pyamg's (a 40k-vertex thin plate:
-1.48 against 2.09 ms for a forward and a backward sweep in float32) because
+One level of a V-cycle is a symmetric Gauss-Seidel sweep from zero, the residual restricted to
+the next level, and, on the way up, the coarse correction followed by a second sweep: two
+loops over the level's csr arrays (:func:`smooth_restrict`, :func:`correct_smooth`) where
+pyamg's cycle makes four ``gauss_seidel`` calls and three scipy mat-vecs.  One V-cycle of a
+40k-vertex filter takes 4.3 ms against 6.4 ms (1.04 against 1.67 ms at 10k), with the same CG
+iterations, because
 
 * the column indices are read as unsigned integers, so numba indexes without the wrap-around
-  test a signed index needs (with signed ones the same loop took 3.4 ms);
+  test a signed index needs (a forward and a backward sweep, float32, 40k-vertex thin plate:
+  1.48 ms; 3.4 ms with signed indices; pyamg's 2.09 ms);
 * each row's update is ``x_i += (b_i - A_i x) / a_ii`` with the inverse diagonal found once per
-  matrix (:func:`prepare`), not a test for the diagonal on every entry.
+  matrix (:func:`prepare`), not a test for the diagonal on every entry;
+* the sweep from zero reads only the entries left of the diagonal, and the residual after the
+  backward sweep comes from that sweep's changes, again from the left entries only: two
+  passes over the matrix where sweep, sweep and residual take three;
+* ``P^T r`` is scattered from ``P``'s rows as each residual is formed: neither ``R`` nor the
+  residual vector is stored.
 
-The restriction is ``P^T r`` scattered from ``P``'s rows while each residual is formed, so
-neither ``R`` nor the residual vector is stored.  The arithmetic is that of the pyamg sweep to
-rounding (float32 accumulation, the same row order).
-
-numba compiles the loops on first use and caches them (:func:`surfkf.jit.compiled`).
+The arithmetic is that of pyamg's sweeps to rounding (the same row order; float32
+accumulation in a float32 cycle).  numba compiles the loops on first use and caches them
+(:func:`surfkf.jit.compiled`).
 """
 
 from __future__ import annotations

@@ -450,28 +450,30 @@ class VCycle:
 
     The same cycle as pyamg's ``MultilevelSolver.aspreconditioner(cycle='V')`` with the
     symmetric Gauss-Seidel smoothers of :class:`MapSolver` (one forward and one backward sweep
-    before and after each coarse correction), called straight through pyamg's compiled
-    relaxation: pyamg's Python-level cycle (a residual norm and checks per application) cost
-    1.4x the work itself on a 10k-unknown thin plate.  The coarsest level is factored once
-    (dense Cholesky up to ``DENSE_COARSE`` unknowns, else sparse LU).
+    before and after each coarse correction), each level's work two compiled loops
+    (:mod:`surfkf.cycle_kernel`: 0.65x the time of pyamg's relaxation and scipy's products at
+    10k-40k unknowns; pyamg's Python-level cycle, a residual norm and checks per application,
+    cost 1.4x the work itself on a 10k-unknown thin plate).  The coarsest level is factored
+    once (dense Cholesky up to ``DENSE_COARSE`` unknowns, else sparse LU).
 
     Parameters
     ----------
     levels : list of pyamg levels
-        ``A`` on every level, ``R`` and ``P`` on all but the last (csr, or converted to it).
+        ``A`` on every level, ``P`` on all but the last (csr, or converted to it; the
+        restriction is ``P^T``).
     dtype : {float32, float64}
         Precision of the sweeps and transfers (the coarsest solve is float64).  A V-cycle is a
         preconditioner, correct to a few digits: in float32 it moves 2/3 of the bytes per
         matrix entry (4-byte values beside the 4-byte indices) and the CG it preconditions
         needs the same iterations (measured to rtol 1e-8 on thin plates and membranes,
-        ``docs/solver.md``); the float32 copies share the index arrays.  The operators are
+        ``docs/solver.md``); the float32 copies share the index arrays (viewed unsigned).  The operators are
         scaled by the power of two nearest ``1 / max|A_0|`` (``1 / max diag A_0``: SPD) and the input to unit
         max-norm, so a matrix of any magnitude stays inside float32's range; a cycle that
         still produces non-finite values (a near-singular coarse level) falls back to float64
         for good.
     previous : VCycle, optional
         The cycle this one replaces after :meth:`MapSolver.update`: its float32 copies of the
-        transfers ``R``, ``P`` (unchanged by an update) are reused instead of converted again.
+        interpolations ``P`` (unchanged by an update) are reused instead of converted again.
     """
 
     def __init__(self, levels, dtype=np.float32, *, previous: "VCycle | None" = None):
