@@ -322,7 +322,7 @@ class Fuser:
         st = self.settings
         K_s1 = memory_model((smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr(), st.memory)[0]
         # where the triangles' rows land in the filter's pattern (K_s's, at any scale), found here
-        # rather than in the first frame; the filter checks them (a 'rest' K_s = 0 has none)
+        # rather than in the first frame; the filter checks them before use
         pos = element_positions(self.template.F, prior_pattern(K_s1))
         self._element_pos = pos if pos.size and pos.min() >= 0 else None
         return update_solver(self._prepare_matrix(K_s1, 1.0), K_s1, **self._solver_options)

@@ -24,7 +24,7 @@ def compiled(fn):
 
 
 def unsigned(a: np.ndarray) -> np.ndarray:
-    """A csr index array viewed as unsigned (no copy): int32 -> uint32, int64 -> uint64.
+    """A csr index array viewed as unsigned (no copy if contiguous): int32 -> uint32, int64 -> uint64.
 
     numba tests every signed index for wrap-around (``a[-1]``); an unsigned one it does not, which
     made the Gauss-Seidel sweep 1.9x and ``H^T R^-1 H`` 1.35x faster.  Valid for non-negative

@@ -631,7 +631,7 @@ class InformationKalmanFilter:
         element : (m,) int, optional
             With ``elements`` given at construction: the element whose nodes each row's columns
             are, in the element's order (rows of one element best consecutive).  A speed hint:
-            rows that do not match are accumulated the general way.
+            if any row does not match, the frame is accumulated the general way.
 
         Returns
         -------
@@ -699,18 +699,21 @@ class InformationKalmanFilter:
     def _data_information(self, H, Ri, element=None):
         """``W = H^T R^-1 H`` (eq. 27) and ``g``'s operator ``H^T R^-1``.
 
+        Rows that name their elements (``element``) are accumulated through the elements'
+        positions (:meth:`_positions_of_elements`), others by a search of the pattern.
+
         Returns ``(W, HtRi)``: in 'diagonal' mode with a diagonal ``R^-1`` and ``W`` inside
         ``K_s``'s pattern (rows coupling one element's nodes), ``W`` is its values on
         :meth:`_prior_pattern` (one compiled pass, :func:`surfkf.normal_equations.information_on_pattern`)
         and ``HtRi`` is ``None``; otherwise ``W`` is a csr matrix.
         """
         if isinstance(Ri, np.ndarray) and self.information == "diagonal":
-            from .normal_equations import information_on_elements, information_on_pattern
+            from .normal_equations import _information_on_elements, information_on_pattern
 
             if element is not None and self._elements is not None:
                 pos = self._positions_of_elements()
                 if pos is not None:
-                    W = information_on_elements(H, Ri, element, self._elements, pos, self._prior_pattern().nnz)
+                    W = _information_on_elements(H, Ri, element, self._elements, pos, self._prior_pattern().nnz)
                     if W is not None:
                         return W, None
             W = information_on_pattern(H, Ri, self._prior_pattern())
@@ -745,13 +748,16 @@ class InformationKalmanFilter:
         if pos.size and pos.min() < 0 and not self._Kd_fixed:  # couplings K_s leaves out
             t, k = self._elements.shape
             E = sp.csr_matrix((np.ones(t * k), self._elements.ravel(), np.arange(0, t * k + 1, k)), shape=(t, self.n))
-            self._widen_pattern(E)
-            Kd = self._prior_pattern()
-            pos = element_positions(self._elements, Kd)
+            # all elements at once may be too many for the pattern where one frame's are not:
+            # a refusal here turns off the element path only, not the frames' own widening
+            self._widen_pattern(E, for_good=False)
+            if self._prior_pattern() is not Kd:
+                Kd = self._prior_pattern()
+                pos = element_positions(self._elements, Kd)
         self._element_pos = (Kd, None if pos.size and pos.min() < 0 else pos)
         return self._element_pos[1]
 
-    def _widen_pattern(self, H) -> None:
+    def _widen_pattern(self, H, for_good: bool = True) -> None:
         """Add the couplings of ``H``'s rows to :meth:`_prior_pattern` as explicit zeros.
 
         ``K_s`` may leave out couplings that rows make: a membrane's zero cotangent weights on a
@@ -768,7 +774,7 @@ class InformationKalmanFilter:
                            (np.concatenate([Kd.row, S.row]), np.concatenate([Kd.col, S.col]))), shape=Kd.shape)
         U.sum_duplicates()  # sorted, explicit zeros kept
         if U.nnz > 2 * self._Kd_nnz0:
-            self._Kd_fixed = True
+            self._Kd_fixed = self._Kd_fixed or for_good
             return
         row = np.repeat(np.arange(self.n), np.diff(U.indptr))
         self._Kd, self._Kd_pos = U, np.flatnonzero(U.indices == row)

@@ -49,8 +49,9 @@ def _accumulate(Hp, Hi, Hx, ri, Ap, Ai, nnz):
     c_run = 0  # entries per row of the current run (0: no run yet)
     last = Hp.size - 1
     for i in range(Hp.size):
-        p0 = Hp[i] if i < last else 0
-        c = Hp[i + 1] - p0 if i < last else -1  # -1: past the last row, flush
+        # signed arithmetic: numba would take uint64 (int64 indices viewed unsigned) minus int64 as float
+        p0 = np.int64(Hp[i]) if i < last else 0
+        c = np.int64(Hp[i + 1]) - p0 if i < last else -1  # -1: past the last row, flush
         same = c == c_run
         if same:
             for p in range(c):
@@ -167,6 +168,9 @@ def element_positions(E, pattern: sp.csr_matrix) -> np.ndarray:
         Position in ``pattern`` of entry ``(E[e, a], E[e, b])`` at column ``a k + b`` of row ``e``;
         -1 where the pattern has no such entry.
     """
+    E = np.asarray(E)
+    if not np.issubdtype(E.dtype, np.integer):
+        raise InputError(f"E: expected integer node indices, got {E.dtype}")
     E = np.ascontiguousarray(E, dtype=np.int64)
     n = pattern.shape[0]
     if E.ndim != 2 or (E.size and (E.min() < 0 or E.max() >= n)):
@@ -222,16 +226,33 @@ def information_on_elements(H: sp.csr_matrix, rinv: np.ndarray, element: np.ndar
     E : (t, k) int64
         The elements (:func:`element_positions`).
     positions : (t, k * k) int64
-        :func:`element_positions` of ``E`` on the pattern, without -1.
+        :func:`element_positions` of ``E`` on the pattern, without -1 (checked: the loop
+        writes there).
     nnz : int
         Entries of the pattern.
 
     Returns
     -------
     (nnz,) float64 or None
-        ``W``'s values on the pattern, or ``None`` when a row is not on its element's nodes
-        (the caller then takes :func:`information_on_pattern`).
+        ``W``'s values on the pattern (zeros for no rows), or ``None`` when a row is not on its
+        element's nodes (the caller then takes :func:`information_on_pattern`).
     """
+    E = np.asarray(E)
+    if E.ndim != 2 or not np.issubdtype(E.dtype, np.integer):
+        raise InputError(f"E: expected (t, k) integer node indices, got {E.dtype} of shape {E.shape}")
+    positions = np.asarray(positions)
+    t, k = E.shape
+    if positions.shape != (t, k * k) or not np.issubdtype(positions.dtype, np.integer):
+        raise InputError(f"positions: expected ({t}, {k * k}) integers for E of shape {E.shape}, got "
+                         f"{positions.dtype} of shape {positions.shape}")
+    if positions.size and (positions.min() < 0 or positions.max() >= nnz):  # the loop writes there unchecked
+        raise InputError(f"positions: expected positions in [0, {nnz}) (element_positions' -1: a missing coupling)")
+    return _information_on_elements(H, rinv, element, np.ascontiguousarray(E, dtype=np.int64),
+                                    np.ascontiguousarray(positions, dtype=np.int64), int(nnz))
+
+
+def _information_on_elements(H, rinv, element, E, positions, nnz: int):
+    """:func:`information_on_elements` for ``E`` and ``positions`` checked once by the caller (the filter)."""
     if not (sp.issparse(H) and H.format == "csr"):
         raise InputError(f"H: expected a csr matrix, got {type(H).__name__}")
     m = H.shape[0]
@@ -239,13 +260,14 @@ def information_on_elements(H: sp.csr_matrix, rinv: np.ndarray, element: np.ndar
     element = np.ascontiguousarray(element, dtype=np.int64)
     if rinv.shape != (m,) or element.shape != (m,):
         raise InputError(f"rinv, element: expected shape ({m},) (one per row of H), got {rinv.shape}, {element.shape}")
-    t = E.shape[0]
-    if positions.shape != (t, E.shape[1] ** 2):
-        raise InputError(f"positions: expected shape ({t}, {E.shape[1] ** 2}) for E of shape {E.shape}, got {positions.shape}")
-    if m and (element.min() < 0 or element.max() >= t):
+    t, k = E.shape
+    if m == 0:
+        return np.zeros(nnz)
+    if element.min() < 0 or element.max() >= t:
         raise InputError(f"element: expected indices in [0, {t})")
-    if H.indptr[0] != 0 or H.indptr[-1] > H.indices.size:
-        raise InputError("H: malformed csr row pointers")
+    # rows of k entries each, checked row by row in the loop, end at k m: then no read passes it
+    if H.indptr[0] != 0 or H.indptr[-1] != k * m or H.indices.size < k * m:
+        return None
     W = _accumulate_elements(element, H.indptr, H.indices, np.ascontiguousarray(H.data, dtype=np.float64), rinv,
                              E, positions, int(nnz))
     return W if W.size == nnz else None

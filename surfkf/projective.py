@@ -70,9 +70,9 @@ class DepthAssociation:
         Barycentric coordinates of each sample in its triangle (``None`` on the fuser's
         internal path, which does not need them, nor ``samples`` and ``points``).
     samples : (m, 3) float64
-        Sample positions ``s`` on the surface (world frame).
+        Sample positions ``s`` on the surface (world frame; ``None`` on the fuser's path).
     points : (m, 3) float64
-        Measured points ``p`` (world frame).
+        Measured points ``p`` (world frame; ``None`` on the fuser's path).
     sigma : (m,) float64
         Range noise of each row.
     pixels : (m,) float64
@@ -84,9 +84,9 @@ class DepthAssociation:
 
     measurement: Measurement
     face: np.ndarray
-    bary: np.ndarray
-    samples: np.ndarray
-    points: np.ndarray
+    bary: np.ndarray | None
+    samples: np.ndarray | None
+    points: np.ndarray | None
     sigma: np.ndarray
     pixels: np.ndarray
     n_candidates: int

@@ -132,7 +132,8 @@ class SolveInfo:
     method : str
         ``'rs'``, ``'sa'`` or ``'direct'``.
     final_residual : float
-        Largest relative residual over the columns at exit.
+        Largest relative residual over the columns at exit (at ``rtol >= RECURRENCE_RTOL``
+        CG's recurrence residual, which equals ``|b - A x| / |b|`` to rounding).
     """
 
     iterations: int = 0
@@ -417,17 +418,26 @@ class GalerkinProduct:
         self._arrays = (u(self._P.indptr), u(self._P.indices), self._P.data, u(self._R.indptr), u(self._R.indices),
                         self._R.data, u(B.indptr), u(B.indices), u(C.indptr), u(C.indices), int(C.shape[0]))
 
+    @property
+    def pattern(self) -> sp.csr_matrix:
+        """The pattern of ``R A P`` (zeros; the index arrays every result shares, read-only)."""
+        return _on_pattern(self._C, self._C.data)
+
     def P_is(self, P) -> bool:
-        """Whether the product was built for interpolation ``P`` (the same object or its sorted copy)."""
+        """Whether the product was built for interpolation ``P`` (the same object)."""
         return P is self._P_in
 
     def matches(self, A) -> bool:
-        """Whether ``A`` (csr) has the pattern: the same memory (cheap), or equal indices."""
+        """Whether ``A`` (csr) has the pattern: the same read-only memory (cheap), or equal indices.
+
+        The memory shortcut only for read-only views (the hierarchy's own matrices on a fixed
+        pattern): a writable array could have been edited in place.
+        """
         if A.shape[0] != self._indptr.shape[0] - 1 or A.nnz != self._indices.shape[0]:
             return False
         for a, b in ((A.indptr, self._indptr), (A.indices, self._indices)):
-            same = (a.__array_interface__["data"][0] == b.__array_interface__["data"][0] and a.dtype == b.dtype
-                    and a.shape == b.shape and a.strides == b.strides)
+            same = (not a.flags.writeable and a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
+                    and a.dtype == b.dtype and a.shape == b.shape and a.strides == b.strides)
             if not (same or np.array_equal(a, b)):
                 return False
         return True
@@ -768,6 +778,13 @@ class MapSolver:
             size = DiagonalGalerkin.size(P0)
             if size <= min(GALERKIN_MAX_PER_UNKNOWN * n, GALERKIN_MAX_ENTRIES):
                 self._galerkin = DiagonalGalerkin(fixed, P0)
+                # the coarser levels of every lumped update are on patterns known now: their
+                # products are set up here, not in the first updates
+                pattern = self._galerkin.pattern
+                for i in range(1, len(self.ml.levels) - 1):
+                    lv = self.ml.levels[i]
+                    prod = self.__dict__.setdefault("_products", {})[i] = GalerkinProduct(pattern, lv.R, lv.P)
+                    pattern = prod.pattern
             else:
                 self._galerkin = ProductGalerkin(fixed, P0, self.ml.levels[0].R)
 

@@ -234,8 +234,8 @@ def test_filter_updates_naming_their_elements_equal_those_without(monkeypatch, g
     n = K.shape[0]
     rng = np.random.default_rng(7)
     frames = [(*_face_rows(F, n, 300, rng), rng.uniform(0.5, 2.0, 300), rng.normal(size=300)) for _ in range(3)]
-    real, used = ne.information_on_elements, []
-    monkeypatch.setattr(ne, "information_on_elements", lambda *a: used.append(real(*a) is not None) or real(*a))
+    real, used = ne._information_on_elements, []
+    monkeypatch.setattr(ne, "_information_on_elements", lambda *a: used.append(real(*a) is not None) or real(*a))
     out = []
     for named in (True, False):
         kf = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct",
@@ -277,3 +277,52 @@ def test_element_positions_found_beforehand_are_checked_and_used(monkeypatch):
         InformationKalmanFilter(K, None, np.zeros(n), elements=F, element_positions=good[:, :4])
     with pytest.raises(InputError, match="without elements"):
         InformationKalmanFilter(K, None, np.zeros(n), element_positions=good)
+
+
+def test_int64_indices_take_the_compiled_paths_too():
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(9)
+    H, f = _face_rows(F, n, 200, rng)
+    ri = rng.uniform(0.5, 2.0, 200)
+    H64 = H.copy()
+    H64.indices, H64.indptr = H.indices.astype(np.int64), H.indptr.astype(np.int64)  # scipy would narrow them
+    assert H64.indices.dtype == H64.indptr.dtype == np.int64
+    ref = ne.information_on_pattern(H, ri, K)
+    np.testing.assert_allclose(ne.information_on_pattern(H64, ri, K), ref, rtol=1e-14, atol=1e-14)
+    pos = ne.element_positions(F, K)
+    np.testing.assert_allclose(ne.information_on_elements(H64, ri, f, F, pos, K.nnz), ref, rtol=1e-13, atol=1e-13)
+
+
+def test_element_rows_checked_before_the_unchecked_loop():
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(10)
+    H, f = _face_rows(F, n, 30, rng)
+    ri, pos = np.ones(30), ne.element_positions(F, K)
+    for bad in (np.where(np.arange(pos.size).reshape(pos.shape) == 4, -1, pos), pos + K.nnz):
+        with pytest.raises(InputError, match="positions"):
+            ne.information_on_elements(H, ri, f, F, bad, K.nnz)
+    torn = H.copy()
+    torn.indptr[-1] = torn.indptr[-2]  # the last row empty: the rows end before 3 m
+    assert ne.information_on_elements(torn, ri, f, F, pos, K.nnz) is None
+    few = sp.csr_matrix((H.data[:6], H.indices[:6], np.r_[0, 3, np.full(29, 6)]), shape=H.shape)
+    assert ne.information_on_elements(few, ri, f, F, pos, K.nnz) is None  # 6 stored entries for 30 rows
+    np.testing.assert_array_equal(ne.information_on_elements(sp.csr_matrix((0, n)), np.ones(0), np.zeros(0, int), F,
+                                                             pos, K.nnz), np.zeros(K.nnz))
+    with pytest.raises(InputError, match="E"):
+        ne.element_positions(F.astype(float), K)
+
+
+def test_elements_too_many_for_the_pattern_leave_the_frames_own_widening_alone():
+    # K_s = a diagonal: all triangles at once would more than double the pattern, one frame's do not
+    V, F = icosphere(3)
+    n = len(V)
+    K = 1e-3 * sp.identity(n, format="csr")
+    rng = np.random.default_rng(11)
+    seen = rng.choice(len(F), 20, replace=False)
+    H = sp.csr_matrix((rng.normal(size=60), F[seen].ravel(), np.arange(0, 61, 3)), shape=(20, n))
+    kf = InformationKalmanFilter(K, None, np.zeros(n), S0=1e-3, information="diagonal", method="direct", elements=F)
+    kf.update(H, np.ones(20), rng.normal(size=20), element=seen)
+    assert kf._positions_of_elements() is None  # the element path is off for this pattern
+    assert not kf._Kd_fixed and kf._prior_pattern().nnz > n  # the frame's own couplings were added

@@ -610,12 +610,20 @@ def test_galerkin_products_on_a_fixed_pattern_are_the_sparse_products():
         prod(other)
 
 
-def test_updates_take_fixed_pattern_products_once_a_pattern_repeats():
-    from surfkf.solve import GalerkinProduct
+@pytest.mark.parametrize("order", [1, 2])
+def test_updates_take_fixed_pattern_products_once_a_pattern_repeats(order, monkeypatch):
+    # order 1: a membrane's DiagonalGalerkin fixes level 1's pattern, and the products of the
+    # levels below are set up with it; order 2 on a grid: ProductGalerkin, found on the way
+    from surfkf.solve import DiagonalGalerkin, GalerkinProduct
 
-    K, H, d, X, rng = _problem(n=48, order=2)
+    K, H, d, X, rng = _problem(n=48, order=order)
     A, b = map_system(K, H, np.ones(H.shape[0]), d)
-    s = MapSolver(A, method="sa", order=2, coordinates=X, fixed=K)
+    s = MapSolver(A, method="sa", order=order, coordinates=X, fixed=K)
+    ahead = isinstance(s._galerkin, DiagonalGalerkin)
+    assert ahead == (order == 1)
+    built = []
+    real = GalerkinProduct.__init__
+    monkeypatch.setattr(GalerkinProduct, "__init__", lambda self, *a: built.append(1) or real(self, *a))
     for k in range(3):
         Ak, bk = map_system(K, H, rng.uniform(0.5, 2.0, H.shape[0]), d)
         lumped = np.asarray(abs(Ak - K).sum(axis=1)).ravel()
@@ -625,8 +633,10 @@ def test_updates_take_fixed_pattern_products_once_a_pattern_repeats():
             ref = (levels[i].R @ levels[i].A @ levels[i].P).toarray()
             np.testing.assert_allclose(levels[i + 1].A.toarray(), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
         kinds = {type(p).__name__ for p in s._products.values()}
-        assert kinds == ({"tuple"} if k == 0 else {"GalerkinProduct"})  # scipy once, then the patterns' product
+        # known ahead, or scipy's product once and then the patterns' product
+        assert kinds == ({"tuple"} if k == 0 and not ahead else {"GalerkinProduct"})
         x, info = s.solve(bk, rtol=1e-10)
         assert info.converged and np.linalg.norm(Ak @ x - bk) <= 1e-9 * np.linalg.norm(bk)
+    assert len(built) == (0 if ahead else len(s.ml.levels) - 2)  # none set up again
     scaled = s.scaled(4.0)
     assert scaled._products is not s._products and all(isinstance(p, GalerkinProduct) for p in scaled._products.values())
