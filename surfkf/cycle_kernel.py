@@ -9,9 +9,10 @@ iterations, because
 
 * the column indices are read as unsigned integers, so numba indexes without the wrap-around
   test a signed index needs (a forward and a backward sweep, float32, 40k-vertex thin plate:
-  1.48 ms; 3.4 ms with signed indices; pyamg's 2.09 ms);
+  1.79 against 3.39 ms with signed indices; pyamg's 2.8 ms);
 * each row's update is ``x_i += (b_i - A_i x) / a_ii`` with the inverse diagonal found once per
-  matrix (:func:`prepare`), not a test for the diagonal on every entry;
+  matrix (:func:`prepare`), not a test for the diagonal on every entry (1.48 against 1.97 ms;
+  pyamg's 2.1 ms);
 * the sweep from zero reads only the entries left of the diagonal, and the residual after the
   backward sweep comes from that sweep's changes, again from the left entries only: two
   passes over the matrix where sweep, sweep and residual take three;
