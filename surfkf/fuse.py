@@ -500,7 +500,9 @@ class Fuser:
             a = associate(self.template)
             if a.m:
                 # the returns' information over the triangles they were associated with
-                area = self.template.face_areas[np.unique(a.face)].sum()
+                seen = np.zeros(self.template.F.shape[0], dtype=bool)
+                seen[a.face] = True  # a mask, not np.unique's sort (3 ms at 40k vertices)
+                area = self.template.face_areas[seen].sum()
                 self._build(float(n_returns * np.mean(1.0 / a.sigma**2) / area), float(np.median(a.sigma)))
                 first.append(a)
         if not self._advance(t) or n_returns == 0:

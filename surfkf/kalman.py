@@ -168,7 +168,10 @@ def memory_model(K, mode="rest", *, rest_fraction=0.01):
     else:
         raise InputError(f"mode: expected 'rest', 'sticky' or a float in [0, 1], got {type(mode).__name__}")
     a = max(alpha, eps)
-    return (a * K).tocsr(), ((1.0 - a) * K).tocsr()
+    # sticky: K_F = 0 without K's pattern of explicit zeros (which the dynamics would check,
+    # factor and multiply by on every prediction)
+    K_F = ((1.0 - a) * K).tocsr() if a < 1.0 else sp.csr_matrix(K.shape)
+    return (a * K).tocsr(), K_F
 
 
 def update_solver(A, K_s, **solver_options) -> MapSolver:
@@ -244,20 +247,6 @@ def _rms(r: np.ndarray) -> float:
         return float("nan")
     sq = r * r if r.ndim == 1 else np.sum(r * r, axis=1)
     return float(np.sqrt(np.mean(sq)))
-
-
-def _positions_fit(pos, E, Kd) -> bool:
-    """Whether ``pos[e, a k + b]`` is the position of ``(E[e, a], E[e, b])`` in ``Kd``, for all."""
-    t, k = E.shape
-    if pos.size and (pos.min() < 0 or pos.max() >= Kd.nnz):
-        return False
-    for a in range(k):
-        lo, hi = Kd.indptr[E[:, a]], Kd.indptr[E[:, a] + 1]
-        for b in range(k):
-            p = pos[:, a * k + b]
-            if not ((p >= lo) & (p < hi) & (Kd.indices[p] == E[:, b])).all():
-                return False
-    return True
 
 
 def prior_pattern(K_s) -> sp.csr_matrix:
@@ -737,13 +726,13 @@ class InformationKalmanFilter:
         Found once per pattern (a widened pattern gets new ones); ``None`` if some element's
         couplings are not in the pattern and cannot be added.
         """
-        from .normal_equations import element_positions
+        from .normal_equations import element_positions, positions_fit
 
         Kd = self._prior_pattern()
         if self._element_pos is not None and self._element_pos[0] is Kd:
             return self._element_pos[1]
         pos, self._given_pos = self._given_pos, None
-        if pos is None or not _positions_fit(pos, self._elements, Kd):
+        if pos is None or not positions_fit(pos, self._elements, Kd):
             pos = element_positions(self._elements, Kd)
         if pos.size and pos.min() < 0 and not self._Kd_fixed:  # couplings K_s leaves out
             t, k = self._elements.shape

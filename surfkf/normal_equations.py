@@ -27,7 +27,8 @@ from .errors import InputError
 from .galerkin_kernel import _lower_bound
 from .jit import compiled
 
-__all__ = ["element_positions", "information_on_elements", "information_on_pattern", "system_on_pattern"]
+__all__ = ["element_positions", "information_on_elements", "information_on_pattern", "positions_fit",
+           "system_on_pattern"]
 
 #: Longest row of ``H`` accumulated in place (a triangle's row has 3 entries).
 MAX_ROW = 64
@@ -178,6 +179,37 @@ def element_positions(E, pattern: sp.csr_matrix) -> np.ndarray:
     if not pattern.has_sorted_indices:
         raise InputError("pattern: expected sorted column indices")
     return _element_positions(E, pattern.indptr, pattern.indices)
+
+
+@compiled
+def _positions_fit(pos, E, Ap, Ai):
+    t, k = E.shape
+    for e in range(t):
+        for a in range(k):
+            r = E[e, a]
+            lo, hi = Ap[r], Ap[r + 1]
+            for b in range(k):
+                p = pos[e, a * k + b]
+                if p < lo or p >= hi or Ai[p] != E[e, b]:
+                    return False
+    return True
+
+
+def positions_fit(positions, E, pattern: sp.csr_matrix) -> bool:
+    """Whether ``positions`` are :func:`element_positions` of ``E`` on ``pattern`` (one pass, no search).
+
+    Parameters
+    ----------
+    positions : (t, k * k) int64
+    E : (t, k) int64
+        Node indices in ``[0, n)`` (checked by the caller).
+    pattern : (n, n) csr_matrix
+    """
+    positions = np.ascontiguousarray(positions, dtype=np.int64)
+    E = np.ascontiguousarray(E, dtype=np.int64)
+    if positions.shape != (E.shape[0], E.shape[1] ** 2):
+        return False
+    return bool(_positions_fit(positions, E, pattern.indptr, pattern.indices))
 
 
 @compiled

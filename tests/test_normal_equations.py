@@ -261,6 +261,10 @@ def test_element_positions_found_beforehand_are_checked_and_used(monkeypatch):
     H, f = _face_rows(F, n, 300, rng)
     ri, d = rng.uniform(0.5, 2.0, 300), rng.normal(size=300)
     good = ne.element_positions(F, prior_pattern(2.0 * K))  # another scale, the same pattern
+    assert ne.positions_fit(good, F, prior_pattern(K))
+    off = good.copy()
+    off[5, 4] += 1  # a neighbour's position in the same row
+    assert not ne.positions_fit(off, F, prior_pattern(K)) and not ne.positions_fit(good[:, :4], F, prior_pattern(K))
     found = []
     real = ne.element_positions
     monkeypatch.setattr(ne, "element_positions", lambda *a: found.append(1) or real(*a))
