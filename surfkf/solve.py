@@ -938,10 +938,15 @@ class MapSolver:
         """``R A P`` of level ``i``: on patterns found once while level ``i``'s pattern repeats.
 
         The first update on a new pattern takes scipy's product and remembers the pattern; the
-        next one on the same pattern builds a :class:`GalerkinProduct` for it.
+        next one on the same pattern builds a :class:`GalerkinProduct` for it.  Not for the
+        finest level: its structural ``A P`` would be kept at about the fine matrix's size times
+        the interpolation's row length, for a product that the filter's updates (``lumped``)
+        never form.
         """
         lv = self.ml.levels[i]
         A = _sorted_csr(lv.A)
+        if i == 0:
+            return (lv.R @ A @ lv.P).tocsr()
         products = self.__dict__.setdefault("_products", {})
         prod = products.get(i)
         if isinstance(prod, GalerkinProduct) and prod.P_is(lv.P) and prod.matches(A):
