@@ -7,7 +7,7 @@ plate (1.7M pairs); binary searches in ``Z``'s sorted rows, in one compiled pass
 of the 48-56 ms it takes now (the rest is the sparse products for ``P^T C P``).
 
 :func:`triple_product` forms the coarser levels' ``R A P`` of every update on patterns found
-once (:class:`surfkf.solve.GalerkinProduct`): 2.6 against 8.1 ms for a 40k-vertex filter's
+once (:class:`surfkf.solve.GalerkinProduct`): 2.0 against 8.1 ms for a 40k-vertex filter's
 second coarse level (scipy's product finds the pattern again every time).
 """
 

@@ -387,7 +387,7 @@ class GalerkinProduct:
     A sparse product finds its pattern every time (scipy's takes a symbolic pass, and a numeric
     pass that drops the entries that cancel); for a hierarchy updated every frame with the
     same patterns only the values change.  The patterns here are structural (every product of
-    stored entries, cancelled or not), so they hold every later matrix's.  2.6 against 8.1 ms
+    stored entries, cancelled or not), so they hold every later matrix's.  2.0 against 8.1 ms
     on a 40k-vertex filter's second coarse level, the same values to 7e-16
     (:func:`surfkf.galerkin_kernel.triple_product`).
 
@@ -461,8 +461,8 @@ class VCycle:
     The same cycle as pyamg's ``MultilevelSolver.aspreconditioner(cycle='V')`` with the
     symmetric Gauss-Seidel smoothers of :class:`MapSolver` (one forward and one backward sweep
     before and after each coarse correction), each level's work two compiled loops
-    (:mod:`surfkf.cycle_kernel`: 0.65x the time of pyamg's relaxation and scipy's products at
-    10k-40k unknowns; pyamg's Python-level cycle, a residual norm and checks per application,
+    (:mod:`surfkf.cycle_kernel`: 0.62-0.67x the time of pyamg's relaxation and scipy's products
+    at 10k-40k unknowns; pyamg's Python-level cycle, a residual norm and checks per application,
     cost 1.4x the work itself on a 10k-unknown thin plate).  The coarsest level is factored
     once (dense Cholesky up to ``DENSE_COARSE`` unknowns, else sparse LU).
 
