@@ -684,7 +684,6 @@ class InformationKalmanFilter:
         data, rowsum = system_on_pattern(Kd.data, Kd.indptr, self._Kd_pos, self._Kd_diag + s, W)
         return _on_pattern(Kd, data), {"rowsum": rowsum, "diagonal": W[self._Kd_pos]}
 
-
     def _data_information(self, H, Ri, element=None):
         """``W = H^T R^-1 H`` (eq. 27) and ``g``'s operator ``H^T R^-1``.
 

@@ -215,6 +215,22 @@ def _on_pattern(pattern: sp.csr_matrix, data: np.ndarray) -> sp.csr_matrix:
     return M
 
 
+def _same_pattern(A, indptr, indices) -> bool:
+    """Whether csr ``A`` has the pattern ``(indptr, indices)``: the same read-only memory (cheap), or equal arrays.
+
+    The memory shortcut only for read-only views (matrices on a fixed pattern, :func:`_on_pattern`):
+    a writable array could have been edited in place.
+    """
+    if A.shape[0] != indptr.shape[0] - 1 or A.nnz != indices.shape[0]:
+        return False
+    for a, b in ((A.indptr, indptr), (A.indices, indices)):
+        same = (not a.flags.writeable and a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
+                and a.dtype == b.dtype and a.shape == b.shape and a.strides == b.strides)
+        if not (same or np.array_equal(a, b)):
+            return False
+    return True
+
+
 def _sorted_csr(M) -> sp.csr_matrix:
     if not (isinstance(M, sp.csr_matrix) and M.has_sorted_indices):  # keep identity when possible
         M = sp.csr_matrix(M).sorted_indices()  # a copy: arrays shared with a caller's stay as they are
@@ -332,14 +348,6 @@ class DiagonalGalerkin:
         return _on_pattern(self.pattern, self.c_data + self._Tt.T @ np.asarray(x, dtype=np.float64))
 
 
-def _with_dtype(M, dtype, scale: float = 1.0):
-    """``scale M`` as csr with its values in ``dtype``; a csr input's index arrays are shared."""
-    M = _sorted_csr(M)
-    if M.dtype == dtype and scale == 1.0:
-        return M
-    return sp.csr_matrix(((M.data * scale).astype(dtype), M.indices, M.indptr), shape=M.shape, copy=False)
-
-
 class ProductGalerkin:
     """``P^T (C + diag(x)) P`` from a precomputed ``P^T C P`` and one product ``P^T (x P)``.
 
@@ -428,19 +436,8 @@ class GalerkinProduct:
         return P is self._P_in
 
     def matches(self, A) -> bool:
-        """Whether ``A`` (csr) has the pattern: the same read-only memory (cheap), or equal indices.
-
-        The memory shortcut only for read-only views (the hierarchy's own matrices on a fixed
-        pattern): a writable array could have been edited in place.
-        """
-        if A.shape[0] != self._indptr.shape[0] - 1 or A.nnz != self._indices.shape[0]:
-            return False
-        for a, b in ((A.indptr, self._indptr), (A.indices, self._indices)):
-            same = (not a.flags.writeable and a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
-                    and a.dtype == b.dtype and a.shape == b.shape and a.strides == b.strides)
-            if not (same or np.array_equal(a, b)):
-                return False
-        return True
+        """Whether ``A`` (csr) has the pattern (:func:`_same_pattern`)."""
+        return _same_pattern(A, self._indptr, self._indices)
 
     def __call__(self, A) -> sp.csr_matrix:
         """``R A P`` as a sorted csr matrix on the product's pattern, for ``A`` that :meth:`matches`."""
@@ -770,6 +767,7 @@ class MapSolver:
             self._B = self._near_null(n, coordinates, near_null_space)
         self._build()
         self._galerkin = None
+        self._products: dict = {}  # level -> GalerkinProduct, or (P, A) for a pattern seen once
         if fixed is not None and self.ml is not None and len(self.ml.levels) > 1:
             fixed = _as_square_csr(fixed, "fixed")
             if fixed.shape != self.A.shape:
@@ -783,7 +781,7 @@ class MapSolver:
                 pattern = self._galerkin.pattern
                 for i in range(1, len(self.ml.levels) - 1):
                     lv = self.ml.levels[i]
-                    prod = self.__dict__.setdefault("_products", {})[i] = GalerkinProduct(pattern, lv.R, lv.P)
+                    prod = self._products[i] = GalerkinProduct(pattern, lv.R, lv.P)
                     pattern = prod.pattern
             else:
                 self._galerkin = ProductGalerkin(fixed, P0, self.ml.levels[0].R)
@@ -947,12 +945,11 @@ class MapSolver:
         A = _sorted_csr(lv.A)
         if i == 0:
             return (lv.R @ A @ lv.P).tocsr()
-        products = self.__dict__.setdefault("_products", {})
+        products = self._products
         prod = products.get(i)
         if isinstance(prod, GalerkinProduct) and prod.P_is(lv.P) and prod.matches(A):
             return prod(A)
-        if isinstance(prod, tuple) and prod[0] is lv.P and prod[1].shape == A.shape and prod[1].nnz == A.nnz and (
-                np.array_equal(prod[1].indptr, A.indptr) and np.array_equal(prod[1].indices, A.indices)):
+        if isinstance(prod, tuple) and prod[0] is lv.P and _same_pattern(A, prod[1].indptr, prod[1].indices):
             products[i] = GalerkinProduct(A, lv.R, lv.P)
             return products[i](A)
         products[i] = (lv.P, A)  # seen once
@@ -1050,8 +1047,7 @@ class MapSolver:
         out.ml.levels[0].A = out.A
         if self._galerkin is not None:
             out._galerkin = self._galerkin.scaled(c)
-        if "_products" in self.__dict__:  # patterns and interpolation shared, the cache not
-            out._products = dict(self._products)
+        out._products = dict(self._products)  # patterns and interpolation shared, the cache not
         out._finish_hierarchy(smoothers=False)  # the cycle's float32 transfers are shared
         return out
 
