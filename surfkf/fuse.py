@@ -77,14 +77,13 @@ GATE_EDGES = 4.0
 def _lumped_rows(H, rinv, rule: str) -> np.ndarray:
     """The filter's lumping rule (:func:`surfkf.kalman._lump`) of ``H^T diag(rinv) H`` without forming it.
 
-    Row sums of ``|H|^T diag(rinv) |H|`` (equal to those of ``|W|`` when each row's entries share
-    a sign, as barycentric rows along outward normals do), or its diagonal.  Entry by entry:
-    the fuser's rows hold distinct columns (a triangle's corners), so no duplicates to sum.
+    :func:`surfkf.normal_equations.lumped_information`: the fuser's rows hold distinct columns
+    (a triangle's corners) and share a sign, so its row sums of ``|H|^T diag(rinv) |H|`` are
+    those of ``|W|``.
     """
-    if rule == "diagonal":
-        return sp.csr_matrix((H.data**2, H.indices, H.indptr), shape=H.shape).T @ rinv
-    Ha = sp.csr_matrix((np.abs(H.data), H.indices, H.indptr), shape=H.shape)
-    return Ha.T @ (rinv * (Ha @ np.ones(H.shape[1])))
+    from .normal_equations import _lumped_information
+
+    return _lumped_information(H, rinv, rule)
 
 
 def _frame(method):
@@ -152,12 +151,14 @@ class FuseSettings:
         Per-frame cap on the points used, relative to the vertex count; a larger frame is
         subsampled at random (fixed seed) and its weights scaled so its information is kept.
     rtol : float
-        Relative tolerance of the per-frame multigrid solve.  Loose, because the filter carries
+        Relative tolerance of the per-frame multigrid solve, relative to each solve's initial
+        residual (a relinearization's warm start included).  Loose, because the filter carries
         the state: the next frame's innovation is taken from the state a frame left, so what
-        one solve leaves undone is not lost.  3e-2 takes 3 CG iterations per 10k-vertex depth
-        frame instead of 5-8 at 1e-3, with the same chamfer to 0.1 um
-        (``scripts/bench_fuse_speed.py``) and the same tracking error
-        (``scripts/bench_deforming.py``); the tests check it against solves to 1e-8.
+        one solve leaves undone is not lost.  0.3 takes one CG iteration per linearization of
+        a steady depth frame (3 at 3e-2, 5-8 at 1e-3), with chamfers within 1 um of 3e-2's
+        (``scripts/bench_fuse_speed.py``: 0.031 against 0.032 mm at 10k vertices, 0.033
+        against 0.034 at 40k) and the same tracking error (``scripts/bench_deforming.py``);
+        the tests check it against solves to 1e-8.
     seed : int
         Seed of the subsampling.
     """
@@ -171,7 +172,7 @@ class FuseSettings:
     relax_time: float = 10.0
     iterations: int = 4
     points_per_vertex: float = 6.0
-    rtol: float = 3e-2
+    rtol: float = 0.3
     seed: int = 0
 
     def validate(self) -> "FuseSettings":
@@ -269,7 +270,10 @@ class Fuser:
         self._rng = as_rng(self.settings.seed)
         self._threads = None
         st = self.settings
-        self._solver_options = dict(order=prior_order(st.prior), rtol=st.rtol, **self._near_null())
+        # rtol relative to a solve's initial residual: a relinearization, warm-started from the
+        # last one's update, still moves (relative to |b| a loose rtol would accept the start)
+        self._solver_options = dict(order=prior_order(st.prior), rtol=st.rtol, relative_to="initial",
+                                    **self._near_null())
         self._unit_solver = self._unit_hierarchy()
         if info_density is not None:
             self._build(as_positive(info_density, "info_density"))

@@ -27,8 +27,8 @@ from .errors import InputError
 from .galerkin_kernel import _lower_bound
 from .jit import compiled
 
-__all__ = ["element_positions", "information_on_elements", "information_on_pattern", "positions_fit",
-           "system_on_pattern"]
+__all__ = ["element_positions", "information_on_elements", "information_on_pattern", "lumped_information",
+           "positions_fit", "system_on_pattern"]
 
 #: Longest row of ``H`` accumulated in place (a triangle's row has 3 entries).
 MAX_ROW = 64
@@ -355,3 +355,60 @@ def system_on_pattern(data, indptr, diag_pos, diag, W):
     _system(data, indptr, diag_pos, diag, W, A, rowsum)
     return A, rowsum
 
+
+
+@compiled
+def _row_lumps(Hp, Hi, Hx, ri, n, diagonal):
+    out = np.zeros(n)
+    for i in range(Hp.size - 1):
+        p0, p1 = Hp[i], Hp[i + 1]
+        if diagonal:
+            for p in range(p0, p1):
+                out[Hi[p]] += ri[i] * Hx[p] * Hx[p]
+        else:
+            s = 0.0
+            for p in range(p0, p1):
+                s += abs(Hx[p])
+            s *= ri[i]
+            for p in range(p0, p1):
+                out[Hi[p]] += abs(Hx[p]) * s
+    return out
+
+
+def lumped_information(H: sp.csr_matrix, rinv: np.ndarray, rule: str = "rowsum") -> np.ndarray:
+    """A diagonal lumping of ``W = H^T diag(rinv) H`` without forming it (one pass over the rows).
+
+    Parameters
+    ----------
+    H : (m, n) csr_matrix
+        No repeated column within a row (then the rules below are ``W``'s).
+    rinv : (m,) float64
+        Non-negative row weights.
+    rule : {'rowsum', 'diagonal'}
+        Row sums of ``|H|^T diag(rinv) |H|`` (equal to those of ``|W|`` when each row's entries
+        share a sign, as barycentric rows along outward normals do), or ``W``'s diagonal.
+
+    Returns
+    -------
+    (n,) float64
+    """
+    if not (sp.issparse(H) and H.format == "csr"):
+        raise InputError(f"H: expected a csr matrix, got {type(H).__name__}")
+    if rule not in ("rowsum", "diagonal"):
+        raise InputError(f"rule: expected 'rowsum' or 'diagonal', got {rule!r}")
+    m, n = H.shape
+    rinv = np.ascontiguousarray(rinv, dtype=np.float64)
+    if rinv.shape != (m,):
+        raise InputError(f"rinv: expected shape ({m},) (one per row of H), got {rinv.shape}")
+    if H.indptr.size != m + 1 or H.indptr[0] != 0 or np.any(np.diff(H.indptr) < 0) \
+            or min(H.indices.size, H.data.size) < H.indptr[-1] or (H.nnz and (H.indices.min() < 0 or H.indices.max() >= n)):  # the loop reads unchecked
+        raise InputError("H: malformed csr structure (row pointers or column indices out of range)")
+    return _lumped_information(H, rinv, rule)
+
+
+def _lumped_information(H, rinv, rule: str) -> np.ndarray:
+    """:func:`lumped_information` for a well-formed ``H`` and ``(m,)`` float64 ``rinv`` (the fuser's own rows)."""
+    from .jit import unsigned
+
+    return _row_lumps(unsigned(H.indptr), unsigned(H.indices), np.ascontiguousarray(H.data, dtype=np.float64),
+                      np.ascontiguousarray(rinv, dtype=np.float64), H.shape[1], rule == "diagonal")

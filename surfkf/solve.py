@@ -573,11 +573,12 @@ class VCycle:
         return xc
 
 
-def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
+def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500, relative_to: str = "rhs"):
     """Preconditioned conjugate gradients for SPD ``A x = b``.
 
-    Stops when ``|b - A x| <= rtol |b|`` (the recurrence residual, recomputed from ``A`` every
-    ``PCG_RECOMPUTE`` iterations so that rounding cannot fake convergence at tight ``rtol``).
+    Stops when ``|b - A x| <= rtol |b|`` (``relative_to='rhs'``) or ``<= rtol |b - A x0|``
+    (``'initial'``), the recurrence residual, recomputed from ``A`` every ``PCG_RECOMPUTE``
+    iterations so that rounding cannot fake convergence at tight ``rtol``.
 
     Parameters
     ----------
@@ -591,6 +592,9 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
         Initial guess.
     rtol : float
     maxiter : int
+    relative_to : {'rhs', 'initial'}
+        What ``rtol`` is relative to.  ``'initial'``: a loose tolerance on a warm start still
+        asks for progress from it (with ``'rhs'`` a guess within ``rtol |b|`` takes no step).
 
     Returns
     -------
@@ -603,11 +607,13 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500):
         z = M(r)
         return z.copy() if np.shares_memory(z, r) else z  # r is updated in place below
 
+    if relative_to not in ("rhs", "initial"):
+        raise InputError(f"relative_to: expected 'rhs' or 'initial', got {relative_to!r}")
     x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=np.float64)
     # a zero guess (the filter's warm start when the state is the prediction) needs no product
     r = b.copy() if x0 is None or not x.any() else b - A @ x
-    tol = rtol * (np.linalg.norm(b) or 1.0)
     res = [float(np.linalg.norm(r))]
+    tol = rtol * ((res[0] if relative_to == "initial" else np.linalg.norm(b)) or 1.0)
     if res[0] <= tol:
         return x, res
     z = precondition(r)
@@ -698,6 +704,9 @@ class MapSolver:
         Explicit near-null space for ``'sa'`` (overrides ``coordinates``).
     rtol : float
         Default relative residual tolerance.
+    relative_to : {'rhs', 'initial'}
+        Default reference of ``rtol``: ``|b|``, or the warm start's residual ``|b - A x0|``
+        (see :func:`pcg`).
     maxiter : int
         Maximum CG iterations per right-hand side.
     strict : bool
@@ -733,6 +742,7 @@ class MapSolver:
         coordinates=None,
         near_null_space=None,
         rtol: float = 1e-8,
+        relative_to: str = "rhs",
         maxiter: int = 500,
         strict: bool = False,
         fixed=None,
@@ -760,6 +770,9 @@ class MapSolver:
                 coordinates = None
         self.method = method
         self.rtol = float(rtol)
+        if relative_to not in ("rhs", "initial"):
+            raise InputError(f"relative_to: expected 'rhs' or 'initial', got {relative_to!r}")
+        self.relative_to = relative_to
         self.maxiter = int(maxiter)
         self.strict = bool(strict)
         self._B = None
@@ -955,7 +968,7 @@ class MapSolver:
         products[i] = (lv.P, A)  # seen once
         return (lv.R @ A @ lv.P).tocsr()
 
-    def solve(self, b, x0=None, rtol=None):
+    def solve(self, b, x0=None, rtol=None, relative_to=None):
         """Solve ``A x = b`` with preconditioned CG (or directly).
 
         Parameters
@@ -966,6 +979,8 @@ class MapSolver:
             Warm start (e.g. the previous solution).
         rtol : float, optional
             Relative residual tolerance (default: the solver's).
+        relative_to : {'rhs', 'initial'}, optional
+            What ``rtol`` is relative to (default: the solver's; see :func:`pcg`).
 
         Returns
         -------
@@ -977,6 +992,9 @@ class MapSolver:
         if self.method == "direct":
             return self._direct.solve(b)
         tol = self.rtol if rtol is None else float(rtol)
+        ref = self.relative_to if relative_to is None else relative_to
+        if ref not in ("rhs", "initial"):
+            raise InputError(f"relative_to: expected 'rhs' or 'initial', got {ref!r}")
         B2 = b.reshape(n, -1)
         X0 = None
         if x0 is not None:
@@ -995,7 +1013,7 @@ class MapSolver:
                 X[:, k] = 0.0
                 continue
             xk, res = pcg(self.A, bk, self._cycle, x0=None if X0 is None else X0[:, k], rtol=tol,
-                          maxiter=self.maxiter)
+                          maxiter=self.maxiter, relative_to=ref)
             X[:, k] = xk
             residuals = [r / bn for r in res]
             total_it += max(len(res) - 1, 0)
@@ -1003,7 +1021,8 @@ class MapSolver:
             # tolerances it decides convergence as well, without another product
             rk = res[-1] / bn if tol >= RECURRENCE_RTOL else float(np.linalg.norm(bk - self.A @ xk) / bn)
             worst = rk if np.isnan(rk) else max(worst, rk)
-            if not rk <= 10 * tol:  # NaN is not convergence
+            goal = tol * res[0] / bn if ref == "initial" else tol
+            if not rk <= 10 * goal:  # NaN is not convergence
                 converged = False
         if not converged and self.strict:
             raise ConvergenceError(

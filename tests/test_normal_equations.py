@@ -330,3 +330,35 @@ def test_elements_too_many_for_the_pattern_leave_the_frames_own_widening_alone()
     kf.update(H, np.ones(20), rng.normal(size=20), element=seen)
     assert kf._positions_of_elements() is None  # the element path is off for this pattern
     assert not kf._Kd_fixed and kf._prior_pattern().nnz > n  # the frame's own couplings were added
+
+
+def test_lumped_information_equals_the_lumps_of_the_product():
+    F, K = _prior()
+    n = K.shape[0]
+    rng = np.random.default_rng(7)
+    H = _rows(F, n, 700, rng)
+    rinv = rng.uniform(0.5, 2.0, 700)
+    W = (H.T @ sp.diags(rinv) @ H).tocsr()
+    Ha = abs(H)
+    np.testing.assert_allclose(ne.lumped_information(H, rinv, "diagonal"), W.diagonal(), rtol=1e-13)
+    # rowsum: of |H|^T R |H|, which is |W|'s when each row's entries share a sign
+    np.testing.assert_allclose(ne.lumped_information(H, rinv, "rowsum"),
+                               np.asarray((Ha.T @ sp.diags(rinv) @ Ha).sum(axis=1)).ravel(), rtol=1e-13)
+    Hp = abs(H).tocsr()
+    np.testing.assert_allclose(ne.lumped_information(Hp, rinv), np.asarray(abs(Hp.T @ sp.diags(rinv) @ Hp).sum(axis=1)).ravel(),
+                               rtol=1e-13)
+    assert not ne.lumped_information(H[:0], rinv[:0]).any()
+    with pytest.raises(InputError, match="rule"):
+        ne.lumped_information(H, rinv, "trace")
+    with pytest.raises(InputError, match="rinv"):
+        ne.lumped_information(H, rinv[:-1])
+    with pytest.raises(InputError, match="csr"):
+        ne.lumped_information(H.tocsc(), rinv)
+    bad = H.copy()
+    bad.indices[5] = n  # a column past the last node: the loop would write out of bounds
+    with pytest.raises(InputError, match="malformed"):
+        ne.lumped_information(bad, rinv)
+    torn = H.copy()
+    torn.indptr[3] = torn.indptr[4] + 1  # a row pointer going back
+    with pytest.raises(InputError, match="malformed"):
+        ne.lumped_information(torn, rinv)

@@ -289,7 +289,8 @@ def test_loose_per_frame_tolerance_stays_close_to_the_exact_filter():
 
     Each frame leaves a residual of rtol |g| unsolved; the next frame's innovation is computed
     from the state it left, so the loose filter stays within a small fraction of the estimation
-    error of the exact one (measured: 6 um RMS apart, both 82 um from the truth, sigma 1 mm).
+    error of the exact one (measured at rtol 0.3: 7.4 um RMS apart, 80 against 82 um from the
+    truth, sigma 1 mm; at 3e-2: 1.6 um apart).
     """
     from surfkf.solve import DIRECT_THRESHOLD
 
@@ -310,6 +311,26 @@ def test_loose_per_frame_tolerance_stays_close_to_the_exact_filter():
     assert sum(its_loose) < 0.2 * sum(its_exact)  # the point of it
     assert np.sqrt(np.mean((loose - exact) ** 2)) < 0.15 * err
     assert np.sqrt(np.mean((loose - u_true) ** 2)) < 1.05 * err
+
+
+def test_every_linearization_of_a_frame_takes_a_solver_step():
+    """The loose per-frame rtol counts from each solve's initial residual.
+
+    A relinearization starts from the last one's update; relative to ``|g|`` that start already
+    meets rtol = 0.3, the solve takes no step, the surface does not move and the iterated EKF
+    stops after two linearizations (measured: 2 linearizations and 1 CG iteration per frame).
+    """
+    from surfkf.kalman import UPDATE_DIRECT_THRESHOLD
+
+    V, F = blob(4)
+    assert V.shape[0] > UPDATE_DIRECT_THRESHOLD  # multigrid CG, not the direct solve
+    seq = static_sequence(V, F, n_views=3, intrinsics=Intrinsics.from_fov(160, 120, 40.0), sigma=1e-3, rng=1)
+    tm = TriMesh(V, F)
+    template = TriMesh(V - 0.002 * tm.vertex_normals, F)  # 2 mm inside: the first frame relinearizes
+    fu = Fuser(template, FuseSettings(outliers="off"))
+    stats = [fu.step_depth(fr.scan.depth, fr.camera.intrinsics, fr.camera.pose, 1e-3, fr.time) for fr in seq.frames]
+    assert stats[0].linearizations > 2
+    assert all(st.solver_iterations >= st.linearizations for st in stats)
 
 
 @pytest.mark.parametrize("smoothing", [None, 1e-3])

@@ -260,6 +260,37 @@ def test_pcg_with_the_identity_as_preconditioner_is_plain_cg():
     assert np.linalg.norm(A @ x - b) <= 1e-9 * np.linalg.norm(b)
 
 
+def test_rtol_relative_to_the_initial_residual_makes_a_warm_start_progress():
+    """``relative_to='initial'``: a loose rtol still reduces a good warm start's residual by rtol.
+
+    Relative to ``|b|`` the same start is accepted as it is (no step): a relinearized frame
+    warm-started from the last update would then not move.
+    """
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    x_exact = spd_solve(A, b)
+    x0 = 0.9 * x_exact  # the update of a nearby linearization
+    r0 = np.linalg.norm(b - A @ x0)
+    assert r0 < 0.3 * np.linalg.norm(b)  # within the loose tolerance relative to |b|
+    s = MapSolver(A, method="sa", coordinates=X, rtol=0.3)
+    x, info = s.solve(b, x0=x0)
+    assert info.iterations == 0 and np.array_equal(x, x0)
+    for solver, kw in ((s, dict(relative_to="initial")), (MapSolver(A, method="sa", coordinates=X, rtol=0.3,
+                                                                   relative_to="initial"), {})):
+        x, info = solver.solve(b, x0=x0, **kw)
+        assert info.iterations >= 1 and info.converged
+        assert np.linalg.norm(b - A @ x) <= 0.3 * r0
+        assert np.linalg.norm(x - x_exact) < np.linalg.norm(x0 - x_exact)
+    x, res = pcg(A, b, s._cycle, x0=x0, rtol=1e-3, relative_to="initial")
+    assert res[0] == pytest.approx(r0) and res[-1] <= 1e-3 * r0
+    with pytest.raises(InputError, match="relative_to"):
+        pcg(A, b, s._cycle, relative_to="b")
+    with pytest.raises(InputError, match="relative_to"):
+        s.solve(b, relative_to="x0")
+    with pytest.raises(InputError, match="relative_to"):
+        MapSolver(A, method="sa", coordinates=X, relative_to=None)
+
+
 def test_a_broken_preconditioner_is_reported_not_converged():
     K, H, d, X, rng = _problem(n=48, order=2)
     A, b = map_system(K, H, np.ones(H.shape[0]), d)
@@ -640,3 +671,4 @@ def test_updates_take_fixed_pattern_products_once_a_pattern_repeats(order, monke
     assert len(built) == (0 if ahead else len(s.ml.levels) - 2)  # none set up again
     scaled = s.scaled(4.0)
     assert scaled._products is not s._products and all(isinstance(p, GalerkinProduct) for p in scaled._products.values())
+
