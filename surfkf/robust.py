@@ -363,43 +363,24 @@ def estimate_parameters(
 
     # s1 = scale * base with scale > 0: its median and maximum follow from base's
     base_median, base_max = float(np.median(base)), float(np.max(base))
-
-    def s2_bounds(scale):
-        lo = max(SIGMA2_MIN_FACTOR * scale * base_median, 2.0 * scale * base_max)
-        return lo, max(lo, upper)
-
     s1 = scale * base
     if s2_fixed is None:
-        lo2, hi2 = s2_bounds(scale)
-        s2 = float(np.clip(np.sqrt(np.mean(r * r) / dim), lo2, hi2))
+        lo2 = max(SIGMA2_MIN_FACTOR * scale * base_median, 2.0 * scale * base_max)
+        s2 = float(np.clip(np.sqrt(np.mean(r * r) / dim), lo2, max(lo2, upper)))
     else:
         s2 = s2_fixed
-    r2 = r * r
     model = ContaminatedGaussian(s1, s2, eps, dim)  # validates sigma2 > sigma1 once; EM keeps it
 
-    # the two log components serve the log-likelihood of this model and the E-step of the next
-    a, b = _log_components(r2, s1, s2, eps, dim)  # no model object per EM step
-    ll = [float(np.logaddexp(a, b).sum())]
-    converged = False
-    it = 0
-    for it in range(1, max_iterations + 1):
-        w = _inlier_posterior(a, b)  # = model.responsibilities(r)
-        sw = float(w.sum())
-        if fit_scale and sw > 0:
-            scale = float(np.clip(np.sqrt(np.sum(w * r2 / base**2) / (dim * sw)), slo, shi))
-        if fit_epsilon:
-            eps = float(np.clip(1.0 - sw / m, elo, ehi))
-        s1 = scale * base
-        if s2_fixed is None and m - sw > 0:
-            lo2, hi2 = s2_bounds(scale)
-            s2 = float(np.clip(np.sqrt(np.sum((1.0 - w) * r2) / (dim * (m - sw))), lo2, hi2))
-        a, b = _log_components(r2, s1, s2, eps, dim)
-        ll.append(float(np.logaddexp(a, b).sum()))
-        if ll[-1] - ll[-2] < tol * m:
-            converged = True
-            break
+    from .robust_kernel import em_iterations  # numba loads on first use only
+
+    # each iteration: responsibilities, then the bounded closed-form maximizers (docstring)
+    scale, eps, s2, ll, it, converged = em_iterations(
+        r * r, np.ascontiguousarray(base, dtype=np.float64), float(scale), float(eps), float(s2), int(dim),
+        bool(fit_scale), bool(fit_epsilon), s2_fixed is None, slo, shi, elo, ehi, float(SIGMA2_MIN_FACTOR),
+        base_median, base_max, upper, int(max_iterations), float(tol))
+    ll = [float(v) for v in ll]
     if it:
-        model = ContaminatedGaussian(s1, s2, eps, dim)
+        model = ContaminatedGaussian(scale * base, s2, eps, dim)
     return ParameterEstimate(model, scale, ll, it, converged)
 
 

@@ -9,6 +9,8 @@ from surfkf.errors import InputError
 from surfkf.measurements import spring_terms
 from surfkf.prior import offset_prior, prior_stiffness, smoothness_weight
 from surfkf.robust import (
+    CHI_MEDIAN,
+    SIGMA2_MIN_FACTOR,
     ContaminatedGaussian,
     estimate_parameters,
     incidence_sigma,
@@ -200,6 +202,51 @@ def test_parameter_em_recovers_mixture_and_increases_likelihood():
     assert fixed.model.sigma2 == 0.2 and fixed.model.epsilon == 0.1
     auto = ContaminatedGaussian.auto(r, sig)
     assert np.allclose(auto.sigma1, est.model.sigma1)
+
+
+def _reference_em(r, base, scale, eps, s2, dim, fit_scale, fit_epsilon, fit_s2, sb, eb, s2_lo, upper, iterations):
+    """The EM of ``estimate_parameters`` as whole-array numpy steps (its form before it was compiled)."""
+    def log_components(s1):
+        lp = lambda s: -0.5 * r**2 / s**2 - dim * np.log(s) - 0.5 * dim * np.log(2 * np.pi)
+        return lp(s1) + np.log1p(-eps), lp(s2) + np.log(eps)
+
+    a, b = log_components(scale * base)
+    ll = [np.logaddexp(a, b).sum()]
+    for _ in range(iterations):
+        w = 1.0 / (1.0 + np.exp(b - a))
+        sw = w.sum()
+        if fit_scale:
+            scale = np.clip(np.sqrt(np.sum(w * r**2 / base**2) / (dim * sw)), *sb)
+        if fit_epsilon:
+            eps = np.clip(1.0 - sw / r.size, *eb)
+        if fit_s2:
+            lo = s2_lo(scale)
+            s2 = np.clip(np.sqrt(np.sum((1.0 - w) * r**2) / (dim * (r.size - sw))), lo, max(lo, upper))
+        a, b = log_components(scale * base)
+        ll.append(np.logaddexp(a, b).sum())
+    return scale, eps, s2, np.array(ll)
+
+
+@pytest.mark.parametrize("dim,fit_scale,fit_epsilon,sigma2", [(1, True, True, None), (3, True, False, None),
+                                                             (2, False, True, None), (1, True, True, 0.05)])
+def test_compiled_em_equals_the_numpy_iteration(dim, fit_scale, fit_epsilon, sigma2):
+    rng = np.random.default_rng(dim)
+    n = 3000
+    sig = rng.uniform(0.5e-3, 1.5e-3, n)
+    chi = np.linalg.norm(rng.standard_normal((n, dim)), axis=1)  # residual lengths of dim components
+    r = np.where(rng.random(n) < 0.15, rng.uniform(0, 0.02, n), chi * 1.2 * sig)
+    est = estimate_parameters(r, sig, dim=dim, fit_scale=fit_scale, fit_epsilon=fit_epsilon, sigma2=sigma2,
+                              epsilon=0.05)
+    assert est.converged and est.iterations >= 3
+    scale0 = float(np.clip(np.median(r / sig) / CHI_MEDIAN[dim], 1.0, 20.0)) if fit_scale else 1.0
+    lo = lambda s: max(SIGMA2_MIN_FACTOR * s * np.median(sig), 2.0 * s * sig.max())
+    s20 = sigma2 if sigma2 is not None else float(np.clip(np.sqrt(np.mean(r**2) / dim), lo(scale0), max(lo(scale0), r.max())))
+    scale, eps, s2, ll = _reference_em(r, sig, scale0, 0.05, s20, dim, fit_scale, fit_epsilon, sigma2 is None,
+                                       (1.0, 20.0), (1e-3, 0.5), lo, r.max(), est.iterations)
+    assert est.scale == pytest.approx(scale, rel=1e-12)
+    assert est.model.epsilon == pytest.approx(eps, rel=1e-12)
+    assert est.model.sigma2 == pytest.approx(s2, rel=1e-12)
+    np.testing.assert_allclose(est.log_likelihood, ll, rtol=1e-12)
 
 
 def test_robust_terms_are_reweighted_springs_and_invariant():
