@@ -319,10 +319,13 @@ class LagrangianDynamics:
         (N,) or (N, k) float64
             New array; ``x`` is not modified.
         """
-        x = _as_state(x, self.state_size, "x")
+        x = _as_state(x, self.state_size, "x")  # a copy
+        Phi = self.transition(dt)
+        if Phi._identity:  # no motion (dt = 0, or a massless random walk): the state, not x_rest + (x - x_rest)
+            return x
         xr = self.rest_state(None if x.ndim == 1 else x.shape[1])
         # x_{k+1} = x_rest + Phi (x_k - x_rest)    (the scheme is linear in u - u_rest and v)
-        return xr + self.transition(dt) @ (x - xr)
+        return xr + Phi @ (x - xr)
 
     def discrete_noise(self, dt) -> sp.csr_matrix:
         """Discrete process-noise covariance ``Q_d(dt)`` (module docstring: which integral).

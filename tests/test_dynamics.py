@@ -289,3 +289,21 @@ def test_invalid_matrices_and_steps_raise():
         smoothest_mode_eigenvalue(sp.csr_matrix((4, 4)))
     with pytest.raises(InputError, match="coordinates"):
         relaxation_damping(snake_stiffness(6), 1.0, wavelength=0.5)
+
+
+def test_a_transition_that_does_not_move_returns_the_state_itself():
+    """``K_F = 0`` (massless random walk) or ``dt = 0``: ``predict_mean`` is ``x``, bit for bit.
+
+    Not ``x_rest + (x - x_rest)``, which rounds where the rest state is not zero.
+    """
+    n = 12
+    rng = np.random.default_rng(4)
+    rest = rng.standard_normal(n) * 1e3
+    x = 0.1 + rng.standard_normal(n) * 1e-3  # far from the rest state: x - x_rest rounds
+    assert not np.array_equal(rest + (x - rest), x)  # the rounding the shortcut avoids
+    for K, dt in ((sp.csr_matrix((n, n)), 1.0), (snake_stiffness(n), 0.0)):
+        dyn = LagrangianDynamics(K, damping=1.0, rest=rest)
+        y = dyn.predict_mean(x, dt)
+        assert np.array_equal(y, x) and not np.shares_memory(y, x)
+    moving = LagrangianDynamics(snake_stiffness(n), damping=1.0, rest=rest).predict_mean(x, 1.0)
+    assert not np.array_equal(moving, x)
