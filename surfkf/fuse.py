@@ -68,6 +68,15 @@ RELINEARIZE_FRACTION = 0.02
 #: inlier scale to ~1.6 % (standard error ``1 / sqrt(2 m)``) and the outlier fraction to
 #: ``sqrt(eps (1 - eps) / m)`` (0.005 at 5 %), at 0.6x the EM's cost at 4096.
 ROBUST_SAMPLE = 2048
+#: ``prefilter`` of the update solver's smoothed aggregation (``MapSolver(prefilter=...)``; 0.05
+#: for one-off solves).  A frame takes one CG iteration (``FuseSettings.rtol``), so a cheaper
+#: cycle and hierarchy update beat a stronger cycle.  Measured on ``scripts/bench_fuse_speed.py``'s
+#: frames, 0.05 / 0.2 / 0.3: a steady 40k-vertex depth frame 27.5-29.1 / 25.9-27.9 / 25.8-27.8 ms,
+#: the solver's setup 372-377 / 319-327 / 301-316 ms, the same chamfer (10k: 8.5-9.4 / 8.4-8.6 /
+#: 8.3 ms, setup 93-96 / 80-81 / 75 ms).  Beyond 0.2 the weaker cycle shows: on the 6-view blob
+#: of ``tests/test_projective.py`` the filter ends 6-7 um from the exact one at 0.2 and 12-13 um
+#: at 0.3 (estimation error 80-84 um); at 0.5 some frames take two iterations.
+FUSE_PREFILTER = 0.2
 #: Default association gate of depth frames: the larger of this many sigmas and ...
 GATE_SIGMAS = 20.0
 #: ... this many mean edge lengths.
@@ -273,7 +282,7 @@ class Fuser:
         # rtol relative to a solve's initial residual: a relinearization, warm-started from the
         # last one's update, still moves (relative to |b| a loose rtol would accept the start)
         self._solver_options = dict(order=prior_order(st.prior), rtol=st.rtol, relative_to="initial",
-                                    **self._near_null())
+                                    prefilter=FUSE_PREFILTER, **self._near_null())
         self._unit_solver = self._unit_hierarchy()
         if info_density is not None:
             self._build(as_positive(info_density, "info_density"))

@@ -76,6 +76,8 @@ SA_MAX_COARSE = 100
 #: its third level); without it the setup depends on ratios of entries only
 #: (:meth:`MapSolver.scaled`), and matrices of ordinary scale get the same hierarchy as before.
 SA_SMOOTH = ("energy", {"prefilter": {"theta": 0.05}, "tol": float(np.finfo(np.float64).tiny)})
+#: ``SA_SMOOTH``'s prefilter threshold, the default of ``MapSolver(prefilter=...)``.
+SA_PREFILTER = 0.05
 
 #: Strength of connection of ``method='sa'``, per level (the last entry repeats): on the finest
 #: level every matrix neighbour counts (theta 0: the stencil is the model's), on the coarser ones
@@ -711,6 +713,10 @@ class MapSolver:
         Maximum CG iterations per right-hand side.
     strict : bool
         Raise :class:`~surfkf.errors.ConvergenceError` when ``rtol`` is not reached.
+    prefilter : float
+        ``'sa'``: entries of the tentative interpolation below this fraction of their row's
+        largest are dropped before energy smoothing (:data:`SA_SMOOTH`); larger gives sparser
+        interpolation and coarse operators, cheaper cycles and updates, and weaker cycles.
     direct_threshold : int
         Largest ``n`` that ``'auto'`` solves directly.  A direct solver refactorizes on every
         :meth:`update` while multigrid keeps its interpolation, so a solver that is updated
@@ -748,6 +754,7 @@ class MapSolver:
         fixed=None,
         grid_shape=None,
         direct_threshold: int = DIRECT_THRESHOLD,
+        prefilter: float = SA_PREFILTER,
     ):
         self.A = _sorted_csr(_as_square_csr(A))  # the hierarchy's finest level, sorted for its sweeps
         n = self.A.shape[0]
@@ -769,6 +776,12 @@ class MapSolver:
                 # candidate would add a coarse unknown per aggregate (measured 4x slower per scan).
                 coordinates = None
         self.method = method
+        try:
+            self.prefilter = float(prefilter)
+        except (TypeError, ValueError):
+            raise InputError(f"prefilter: expected a fraction in [0, 1), got {prefilter!r}") from None
+        if not 0.0 <= self.prefilter < 1.0:
+            raise InputError(f"prefilter: expected a fraction in [0, 1), got {prefilter!r}")
         self.rtol = float(rtol)
         if relative_to not in ("rhs", "initial"):
             raise InputError(f"relative_to: expected 'rhs' or 'initial', got {relative_to!r}")
@@ -856,7 +869,7 @@ class MapSolver:
                     self.A,
                     B=self._B,
                     # copies: pyamg extends the strength list (and may edit the dicts) in place
-                    smooth=copy.deepcopy(SA_SMOOTH),
+                    smooth=(SA_SMOOTH[0], {**copy.deepcopy(SA_SMOOTH[1]), "prefilter": {"theta": self.prefilter}}),
                     strength=copy.deepcopy(list(SA_STRENGTH)),
                     max_coarse=SA_MAX_COARSE,
                     coarse_solver=COARSE_SOLVER,

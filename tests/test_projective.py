@@ -287,10 +287,11 @@ def test_step_depth_validates_its_inputs_once_and_leaves_the_fuser_unchanged():
 def test_loose_per_frame_tolerance_stays_close_to_the_exact_filter():
     """The default per-frame rtol (multigrid, n > DIRECT_THRESHOLD) against solves to 1e-8.
 
-    Each frame leaves a residual of rtol |g| unsolved; the next frame's innovation is computed
-    from the state it left, so the loose filter stays within a small fraction of the estimation
-    error of the exact one (measured at rtol 0.3: 7.4 um RMS apart, 80 against 82 um from the
-    truth, sigma 1 mm; at 3e-2: 1.6 um apart).
+    Each solve leaves rtol of its initial residual unsolved; the next frame's innovation is
+    computed from the state it left, so the loose filter stays within a small fraction of the
+    estimation error of the exact one (measured at rtol 0.3 with ``FUSE_PREFILTER`` 0.2: 6.1 um
+    RMS apart, 81 against 82 um from the truth, sigma 1 mm; with prefilter 0.05: 7.4 um; with
+    0.3: 12.4 um, which fails; at rtol 3e-2: 1.6 um apart).
     """
     from surfkf.solve import DIRECT_THRESHOLD
 

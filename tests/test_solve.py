@@ -672,3 +672,19 @@ def test_updates_take_fixed_pattern_products_once_a_pattern_repeats(order, monke
     scaled = s.scaled(4.0)
     assert scaled._products is not s._products and all(isinstance(p, GalerkinProduct) for p in scaled._products.values())
 
+
+def test_a_larger_prefilter_gives_a_sparser_hierarchy_that_still_solves():
+    K, H, d, X, _ = _problem(n=64, order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    dense, sparse = (MapSolver(A, method="sa", coordinates=X, rtol=1e-10, prefilter=t) for t in (0.05, 0.3))
+    assert dense.prefilter == 0.05 and sparse.prefilter == 0.3
+    assert sparse.ml.levels[0].P.nnz < dense.ml.levels[0].P.nnz
+    assert sparse.ml.levels[1].A.nnz < dense.ml.levels[1].A.nnz
+    ref = spd_solve(A, b)
+    for s in (dense, sparse):
+        x, info = s.solve(b)
+        assert info.converged and np.linalg.norm(x - ref) <= 1e-7 * np.linalg.norm(ref)
+    assert sparse.scaled(2.0).prefilter == 0.3
+    for bad in (-0.1, 1.0, float("nan"), "x"):
+        with pytest.raises(InputError, match="prefilter"):
+            MapSolver(A, method="sa", coordinates=X, prefilter=bad)
