@@ -12,13 +12,19 @@ numba compiles the loop on first use and caches the machine code (:func:`surfkf.
 3.4 s once per installation for this loop and :mod:`surfkf.normal_equations`, then 0.45 s per
 process (numba's import and loading the cache).
 
-The arithmetic, per triangle ``(A0, A1, A2)`` with unit normal ``n`` (``2 area = |e1 x e2|``)
-and per sample ``s = sum_j b_j A_j`` at sensor-frame position ``X = R^T (s - c)``:
+The arithmetic is done in the sensor frame, where the camera sits at the origin: the corners
+``X_j = R^T (V_j - c)`` and offset directions ``R^T N_j`` are rotated once per call (n vertices)
+instead of every sample there and every row back (a rotation keeps dot and cross products, so
+the rows are the world frame's to rounding).  With the interpolated depth selected rather than
+branched on, 8.6-8.8 -> 7.2 ms per call at 40k vertices and 2.2 -> 1.8 ms at 10k (the
+benchmark's frames, interleaved in one process).  Per triangle
+``(X_0, X_1, X_2)`` with unit normal ``n`` (``2 area = |e1 x e2|``) and per sample
+``X = sum_j b_j X_j``:
 
     u = fx X_x / X_z + cx,  v = fy X_y / X_z + cy          (pinhole projection)
-    p - s = R (D(u, v) ray - X)                              (measured point, world frame)
-    r = n . (p - s),   H_s,j = b_j (n . N_j)                 (eqs. 30-31)
-    pixels = 2 area fx fy (n . (c - s)) / (2 k X_z^3)        (the sample's share of the triangle)
+    q = D(u, v) ray - X                                      (measured point minus sample)
+    r = n . q,   H_s,j = b_j (n . R^T N_j)                   (eqs. 30-31)
+    pixels = 2 area fx fy (-n . X) / (2 k X_z^3)             (the sample's share of the triangle)
 """
 
 from __future__ import annotations
@@ -88,17 +94,28 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     h, w = D.shape
     # pass 1: the triangles facing the sensor (back faces and grazing ones: the view ray to the
     # centroid against the normal); the row buffers are sized by them, not by all triangles
+    n = V.shape[0]
+    X = np.empty((n, 3))  # the corners in the sensor frame, R^T (V - c)
+    M = np.empty((n, 3))  # the offset directions, R^T N
+    for i in range(n):
+        dx, dy, dz = V[i, 0] - c[0], V[i, 1] - c[1], V[i, 2] - c[2]
+        ax, ay, az = Nd[i, 0], Nd[i, 1], Nd[i, 2]
+        for a in range(3):
+            X[i, a] = R[0, a] * dx + R[1, a] * dy + R[2, a] * dz
+            M[i, a] = R[0, a] * ax + R[1, a] * ay + R[2, a] * az
     front = np.empty(t, np.int64)
     n_front = 0
+    mc2 = min_cos * min_cos
     for f in range(t):
         i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
-        nx, ny, nz, dbl = _doubled_normal(V, i0, i1, i2)
-        if not dbl > 0.0:
-            continue
-        vx = (V[i0, 0] + V[i1, 0] + V[i2, 0]) * (1.0 / 3.0) - c[0]
-        vy = (V[i0, 1] + V[i1, 1] + V[i2, 1]) * (1.0 / 3.0) - c[1]
-        vz = (V[i0, 2] + V[i1, 2] + V[i2, 2]) * (1.0 / 3.0) - c[2]
-        if -(nx * vx + ny * vy + nz * vz) / max(dbl * math.sqrt(vx * vx + vy * vy + vz * vz), 1e-300) > min_cos:
+        nx, ny, nz, _ = _doubled_normal(X, i0, i1, i2)
+        vx = (X[i0, 0] + X[i1, 0] + X[i2, 0]) * (1.0 / 3.0)  # the ray to the centroid
+        vy = (X[i0, 1] + X[i1, 1] + X[i2, 1]) * (1.0 / 3.0)
+        vz = (X[i0, 2] + X[i1, 2] + X[i2, 2]) * (1.0 / 3.0)
+        # cos = -(n . v) / (|n| |v|) > min_cos >= 0, squared (no root, no division); a
+        # degenerate triangle (n = 0) fails a > 0
+        a = -(nx * vx + ny * vy + nz * vz)
+        if a > 0.0 and a * a > mc2 * (nx * nx + ny * ny + nz * nz) * (vx * vx + vy * vy + vz * vz):
             front[n_front] = f
             n_front += 1
     cap = n_front * k
@@ -115,32 +132,29 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     per_image = sig_img.shape[0] > 0
     bilinear = bilinear and h >= 2 and w >= 2  # a 1-pixel-wide image has no 2x2 neighbourhood
     g2 = gate * gate
+    ifx, ify = 1.0 / fx, 1.0 / fy
     pix0 = 0.5 / k * fx * fy
     m = 0
     n_cand = 0
     for jf in range(n_front):  # pass 2: their samples
         f = front[jf]
         i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
-        nx, ny, nz, dbl = _doubled_normal(V, i0, i1, i2)
+        nx, ny, nz, dbl = _doubled_normal(X, i0, i1, i2)
         fnx, fny, fnz = nx / dbl, ny / dbl, nz / dbl
-        fd0 = Nd[i0, 0] * fnx + Nd[i0, 1] * fny + Nd[i0, 2] * fnz
-        fd1 = Nd[i1, 0] * fnx + Nd[i1, 1] * fny + Nd[i1, 2] * fnz
-        fd2 = Nd[i2, 0] * fnx + Nd[i2, 1] * fny + Nd[i2, 2] * fnz
+        fd0 = M[i0, 0] * fnx + M[i0, 1] * fny + M[i0, 2] * fnz
+        fd1 = M[i1, 0] * fnx + M[i1, 1] * fny + M[i1, 2] * fnz
+        fd2 = M[i2, 0] * fnx + M[i2, 1] * fny + M[i2, 2] * fnz
         # the corners once per triangle, not once per sample
-        v0x, v0y, v0z = V[i0, 0], V[i0, 1], V[i0, 2]
-        v1x, v1y, v1z = V[i1, 0], V[i1, 1], V[i1, 2]
-        v2x, v2y, v2z = V[i2, 0], V[i2, 1], V[i2, 2]
+        v0x, v0y, v0z = X[i0, 0], X[i0, 1], X[i0, 2]
+        v1x, v1y, v1z = X[i1, 0], X[i1, 1], X[i1, 2]
+        v2x, v2y, v2z = X[i2, 0], X[i2, 1], X[i2, 2]
         for j in range(k):
             b0, b1, b2 = pattern[j, 0], pattern[j, 1], pattern[j, 2]
-            sx = v0x * b0 + v1x * b1 + v2x * b2
-            sy = v0y * b0 + v1y * b1 + v2y * b2
-            sz = v0z * b0 + v1z * b1 + v2z * b2
-            dx, dy, dz = sx - c[0], sy - c[1], sz - c[2]
-            X0 = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz  # R^T (s - c)
-            X1 = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
-            X2 = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
+            X2 = v0z * b0 + v1z * b1 + v2z * b2
             if not X2 > 0.0:
                 continue
+            X0 = v0x * b0 + v1x * b1 + v2x * b2
+            X1 = v0y * b0 + v1y * b1 + v2y * b2
             inv = 1.0 / X2
             u = fx * X0 * inv + cx
             v = fy * X1 * inv + cy
@@ -150,7 +164,7 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
             ui = min(max(int(np.rint(u)), 0), w - 1)
             vi = min(max(int(np.rint(v)), 0), h - 1)
             d = D[vi, ui]
-            exact = False
+            px, py = (ui - cx) * ifx, (vi - cy) * ify  # the nearest pixel's ray (at depth 1)
             if bilinear:
                 u0 = min(max(int(math.floor(u)), 0), w - 2)
                 v0 = min(max(int(math.floor(v)), 0), h - 2)
@@ -159,29 +173,31 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
                 d00, d01, d10, d11 = D[v0, u0], D[v0, u0 + 1], D[v0 + 1, u0], D[v0 + 1, u0 + 1]
                 lo = min(min(d00, d01), min(d10, d11))
                 hi = max(max(d00, d01), max(d10, d11))
-                if lo > 0.0 and hi - lo <= gate:  # four returns on one surface: interpolate
-                    top = d00 + fu * (d01 - d00)
-                    d = top + fv * (d10 + fu * (d11 - d10) - top)
-                    exact = True
+                top = d00 + fu * (d01 - d00)
+                # four returns on one surface: interpolate, on the sample's own ray.  Selected,
+                # not branched on: which one applies is data, a branch the CPU cannot predict
+                exact = (lo > 0.0) & (hi - lo <= gate)
+                d = top + fv * (d10 + fu * (d11 - d10) - top) if exact else d
+                px = X0 * inv if exact else px
+                py = X1 * inv if exact else py
             if not d > 0.0:
                 continue
-            if exact:  # on the sample's own ray
-                q0, q1, q2 = d * X0 * inv - X0, d * X1 * inv - X1, d - X2
-            else:  # the nearest pixel's ray
-                q0, q1, q2 = d * (ui - cx) / fx - X0, d * (vi - cy) / fy - X1, d - X2
-            gx = R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2  # p - s in the world frame
-            gy = R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2
-            gz = R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2
-            if gx * gx + gy * gy + gz * gz > g2:
+            q0, q1, q2 = d * px - X0, d * py - X1, d - X2  # p - s, sensor frame
+            if q0 * q0 + q1 * q1 + q2 * q2 > g2:
                 continue
             face[m] = f
             if points:
                 sample[m] = j
+                sx = V[i0, 0] * b0 + V[i1, 0] * b1 + V[i2, 0] * b2
+                sy = V[i0, 1] * b0 + V[i1, 1] * b1 + V[i2, 1] * b2
+                sz = V[i0, 2] * b0 + V[i1, 2] * b1 + V[i2, 2] * b2
                 S[m, 0], S[m, 1], S[m, 2] = sx, sy, sz
-                P[m, 0], P[m, 1], P[m, 2] = sx + gx, sy + gy, sz + gz
+                P[m, 0] = sx + R[0, 0] * q0 + R[0, 1] * q1 + R[0, 2] * q2  # + R q
+                P[m, 1] = sy + R[1, 0] * q0 + R[1, 1] * q1 + R[1, 2] * q2
+                P[m, 2] = sz + R[2, 0] * q0 + R[2, 1] * q1 + R[2, 2] * q2
             sig[m] = sig_img[vi, ui] if per_image else sigma
-            pixels[m] = pix0 * dbl * (fnx * (c[0] - sx) + fny * (c[1] - sy) + fnz * (c[2] - sz)) * inv * inv * inv
-            r[m] = fnx * gx + fny * gy + fnz * gz
+            pixels[m] = -pix0 * dbl * (fnx * X0 + fny * X1 + fnz * X2) * inv * inv * inv
+            r[m] = fnx * q0 + fny * q1 + fnz * q2
             hv[m, 0], hv[m, 1], hv[m, 2] = b0 * fd0, b1 * fd1, b2 * fd2
             cols[m, 0], cols[m, 1], cols[m, 2] = i0, i1, i2
             m += 1
