@@ -37,7 +37,7 @@ import scipy.sparse as sp
 
 from .dynamics import LagrangianDynamics, relaxation_damping
 from .errors import InputError
-from .kalman import InformationKalmanFilter, memory_model, prior_pattern, update_solver
+from .kalman import InformationKalmanFilter, _memory_split, _prior_fraction, prior_pattern, update_solver
 from .measurements import point_to_plane_terms, spring_terms
 from .projective import MIN_COS, SAMPLES_PER_FACE
 from .prior import prior_order, prior_stiffness, smoothness_weight
@@ -297,7 +297,7 @@ class Fuser:
         n = self.template.n_vertices
         self.lam = smoothness_weight(info_density, self.smoothing, st.prior)
         K = (self.lam * self._K_unit).tocsr()
-        K_s, K_F = memory_model(K, st.memory)
+        K_s, K_F = _memory_split(K, _prior_fraction(st.memory))  # K is the prior's own: no check
         if st.memory == "sticky":
             damping = 1.0  # K_F = 0: a random walk; the damping value is irrelevant
         else:
@@ -333,7 +333,8 @@ class Fuser:
         from .normal_equations import element_positions
 
         st = self.settings
-        K_s1 = memory_model((smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr(), st.memory)[0]
+        K_s1 = _memory_split((smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr(),
+                             _prior_fraction(st.memory))[0]
         # where the triangles' rows land in the filter's pattern (K_s's, at any scale), found here
         # rather than in the first frame; the filter checks them before use
         pos = element_positions(self.template.F, prior_pattern(K_s1))

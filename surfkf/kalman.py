@@ -153,7 +153,11 @@ def memory_model(K, mode="rest", *, rest_fraction=0.01):
     where information exists.  It does not make the surface sticky, because ``K_s`` never acts on
     the mean in ``predict``: relaxation to the rest shape is complete for every ``alpha < 1``.
     """
-    K = _as_stiffness(K, "K")
+    return _memory_split(_as_stiffness(K, "K"), _prior_fraction(mode, rest_fraction))
+
+
+def _prior_fraction(mode, rest_fraction=0.01) -> float:
+    """:func:`memory_model`'s ``a = max(alpha, rest_fraction)``, its arguments validated."""
     eps = as_positive(rest_fraction, "rest_fraction")
     if eps >= 1:
         raise InputError(f"rest_fraction: expected a number in (0, 1), got {eps!r}")
@@ -167,7 +171,15 @@ def memory_model(K, mode="rest", *, rest_fraction=0.01):
             raise InputError(f"mode: a float alpha must lie in [0, 1], got {alpha!r}")
     else:
         raise InputError(f"mode: expected 'rest', 'sticky' or a float in [0, 1], got {type(mode).__name__}")
-    a = max(alpha, eps)
+    return max(alpha, eps)
+
+
+def _memory_split(K: sp.csr_matrix, a: float):
+    """``(a K, (1 - a) K)`` of :func:`memory_model` for a validated float64 csr ``K``.
+
+    For callers that built ``K`` themselves (the fuser, from its own prior): the symmetry check
+    of :func:`memory_model` transposes ``K``, 8 ms of a 40k-vertex thin plate's first frame.
+    """
     # sticky: K_F = 0 without K's pattern of explicit zeros (which the dynamics would check,
     # factor and multiply by on every prediction)
     K_F = ((1.0 - a) * K).tocsr() if a < 1.0 else sp.csr_matrix(K.shape)
