@@ -37,7 +37,7 @@ import scipy.sparse as sp
 
 from .dynamics import LagrangianDynamics, relaxation_damping
 from .errors import InputError
-from .kalman import InformationKalmanFilter, _memory_split, _prior_fraction, prior_pattern, update_solver
+from .kalman import InformationKalmanFilter, _memory_split, _prior_fraction, update_solver
 from .measurements import point_to_plane_terms, spring_terms
 from .projective import MIN_COS, SAMPLES_PER_FACE
 from .prior import prior_order, prior_stiffness, smoothness_weight
@@ -283,7 +283,7 @@ class Fuser:
         # last one's update, still moves (relative to |b| a loose rtol would accept the start)
         self._solver_options = dict(order=prior_order(st.prior), rtol=st.rtol, relative_to="initial",
                                     prefilter=FUSE_PREFILTER, **self._near_null())
-        self._unit_solver = self._unit_hierarchy()
+        self._unit_parts = self._build_unit_parts()
         if info_density is not None:
             self._build(as_positive(info_density, "info_density"))
 
@@ -296,27 +296,22 @@ class Fuser:
         self.process_noise = q
         n = self.template.n_vertices
         self.lam = smoothness_weight(info_density, self.smoothing, st.prior)
-        K = (self.lam * self._K_unit).tocsr()
-        K_s, K_F = _memory_split(K, _prior_fraction(st.memory))  # K is the prior's own: no check
         if st.memory == "sticky":
-            damping = 1.0  # K_F = 0: a random walk; the damping value is irrelevant
+            K_F, damping = sp.csr_matrix((n, n)), 1.0  # a random walk; the damping value is irrelevant
         else:
+            K = (self.lam * self._K_unit).tocsr()
+            K_F = _memory_split(K, _prior_fraction(st.memory))[1]  # K is the prior's own: no check
             # From the full K: a blend alpha then relaxes 1 / (1 - alpha) times slower than 'rest'.
             damping = relaxation_damping(K, st.relax_time, dt=1.0)
         dyn = LagrangianDynamics(
             K_F, damping=damping, rest=np.zeros(n), process_noise=q**2,
             solver_options=dict(order=prior_order(st.prior), coordinates=self.X0, rtol=1e-8),
         )
-        # A whisper of information on the template keeps K_s + S' definite on the prior's null
-        # space (rigid motions in offset space) before data arrive.
-        s0 = 1e-9 * info_density * self.template.vertex_areas
-        self.kf = InformationKalmanFilter(K_s, dyn, np.zeros(n), S0=s0, information="diagonal",
-                                          elements=self.template.F, element_positions=self._element_pos,
-                                          **self._solver_options)
-        # The hierarchy of a data-independent matrix (prior plus the typical data information
-        # per vertex, _prepare_matrix), built at unit density: a resumed run takes the same one.
-        unit = self._unit_solver or self._unit_hierarchy()
-        self._unit_solver = None  # not kept beside the filter's (a second _build rebuilds it)
+        # The filter and the hierarchy of its update matrix, both built at unit density with the
+        # Fuser (_unit_parts): K_s, S0 and the matrix are all proportional to the density.
+        unit_kf, unit = self._unit_parts or self._build_unit_parts()
+        self._unit_parts = None  # not kept beside the filter's (a second _build rebuilds them)
+        self.kf = unit_kf.scaled(info_density, dynamics=dyn)
         self.kf.prepare_solver(solver=unit.scaled(info_density))
         self.noise_information = np.zeros(n)
 
@@ -324,22 +319,26 @@ class Fuser:
         """What the update solver's hierarchy is built on: ``K_s`` plus the typical data diagonal."""
         return (K_s + sp.diags(PREPARE_FRACTION * info_density * self.template.vertex_areas)).tocsr()
 
-    def _unit_hierarchy(self):
-        """The update solver for unit information density (``lam = ell^(2q)``), to be scaled.
+    def _build_unit_parts(self):
+        """The filter and its update solver for unit information density (``lam = ell^(2q)``), to be scaled.
 
-        The prior's weight, its split between prior and dynamics (:func:`memory_model`) and the
-        typical data diagonal are all proportional to the density the first frame sets.
+        The prior's weight, its split between prior and dynamics (:func:`memory_model`), the
+        template's whisper of information ``S0`` and the typical data diagonal are all
+        proportional to the density the first frame sets.  What depends on the pattern alone
+        is found here rather than in the first frame: the filter's check of ``K_s`` (a
+        transposition, 7-11 ms at 40k vertices), its pattern with an explicit diagonal and the
+        triangles' positions in it (``InformationKalmanFilter.scaled`` shares them), and the
+        solver's hierarchy (``MapSolver.scaled``).
         """
-        from .normal_equations import element_positions
-
         st = self.settings
         K_s1 = _memory_split((smoothness_weight(1.0, self.smoothing, st.prior) * self._K_unit).tocsr(),
                              _prior_fraction(st.memory))[0]
-        # where the triangles' rows land in the filter's pattern (K_s's, at any scale), found here
-        # rather than in the first frame; the filter checks them before use
-        pos = element_positions(self.template.F, prior_pattern(K_s1))
-        self._element_pos = pos if pos.size and pos.min() >= 0 else None
-        return update_solver(self._prepare_matrix(K_s1, 1.0), K_s1, **self._solver_options)
+        # A whisper of information on the template keeps K_s + S' definite on the prior's null
+        # space (rigid motions in offset space) before data arrive.
+        kf = InformationKalmanFilter(K_s1, None, np.zeros(self.template.n_vertices), S0=1e-9 * self.template.vertex_areas,
+                                     information="diagonal", elements=self.template.F, **self._solver_options)
+        kf._positions_of_elements()  # builds the pattern, and widens it where K_s lacks a triangle's couplings
+        return kf, update_solver(self._prepare_matrix(K_s1, 1.0), K_s1, **self._solver_options)
 
     def _near_null(self) -> dict:
         """Near-null space of the update solver's smoothed aggregation.
@@ -541,10 +540,10 @@ class Fuser:
         kf = None if self.kf is None else self.kf.snapshot()
         noise = None if self.noise_information is None else self.noise_information.copy()
         return (kf, self.time, self.frames_done, self._rng.bit_generator.state,
-                self.lam, getattr(self, "process_noise", None), noise, self._unit_solver)
+                self.lam, getattr(self, "process_noise", None), noise, self._unit_parts)
 
     def _restore_frame_state(self, saved) -> None:
-        kf, self.time, self.frames_done, rng_state, lam, q, noise, self._unit_solver = saved
+        kf, self.time, self.frames_done, rng_state, lam, q, noise, self._unit_parts = saved
         self._rng.bit_generator.state = rng_state
         if kf is None:  # the failed frame was the one that built the filter
             self.kf, self.lam, self.noise_information = None, None, None

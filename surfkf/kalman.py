@@ -61,6 +61,7 @@ Szeliski & Terzopoulos, eqs. (11), (12), (23)-(29), Appendix D (eqs. 40-41).
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass
 from numbers import Real
@@ -71,7 +72,7 @@ import scipy.sparse as sp
 
 from .dynamics import LagrangianDynamics, _as_state, _as_stiffness, _per_node
 from .errors import InputError
-from .solve import MapSolver, _on_pattern
+from .solve import MapSolver, _as_scale, _on_pattern
 from .validate import as_positive
 
 __all__ = ["UpdateInfo", "InformationKalmanFilter", "memory_model", "update_solver"]
@@ -505,6 +506,54 @@ class InformationKalmanFilter:
         if solver.A.shape != (self.n, self.n):
             raise InputError(f"solver: expected one for {self.n} unknowns, got shape {solver.A.shape}")
         self._solver = solver
+
+    def scaled(self, c, *, dynamics=None) -> "InformationKalmanFilter":
+        """This filter with its prior and its information multiplied by ``c``: ``K_s -> c K_s``, ``S' -> c S'``.
+
+        The mean is kept.  For a prior whose weight is known only later -- the fuser's, set by
+        its first frame's information density: what depends on ``K_s``'s pattern alone (the
+        check that it is symmetric, the pattern with an explicit diagonal, the elements'
+        positions in it, a prepared solver's hierarchy) is found once, on a filter at unit
+        weight, and shared by its scaled copies.  Scaling ``K_s`` and ``S'`` together before any
+        :meth:`predict` is the filter constructed from ``c K_s`` and ``c S0``; after one, the
+        process noise (absolute) is not scaled with them.
+
+        Parameters
+        ----------
+        c : float, > 0
+        dynamics : LagrangianDynamics, optional
+            The copy's system model, of this one's order and size (default: this one's).
+
+        Returns
+        -------
+        InformationKalmanFilter
+            A new filter sharing the index arrays; this one is unchanged.
+        """
+        c = _as_scale(c)
+        order = 1 if self.dynamics is None else self.dynamics.order
+        if dynamics is not None:
+            if not isinstance(dynamics, LagrangianDynamics):
+                raise InputError(f"dynamics: expected LagrangianDynamics, got {type(dynamics).__name__}")
+            if dynamics.n != self.n or dynamics.order != order:
+                raise InputError(f"dynamics: expected {self.n} nodes of order {order}, got {dynamics.n} of order "
+                                 f"{dynamics.order}")
+            dynamics.rest_state(self.k)  # column count of the rest shape must match the mean
+        new = copy.copy(self)
+        new.dynamics = self.dynamics if dynamics is None else dynamics
+        new.K_s = _on_pattern(self.K_s, self.K_s.data * c)
+        new._x = self._x.copy()
+        if self.information == "diagonal":
+            new._s = self._s * c
+        elif self.information == "sparse":
+            new._Sp = (self._Sp * c).tocsr()
+        else:
+            new._Ks_dense, new._Sd = self._Ks_dense * c, self._Sd * c
+        if self._Kd is not None:
+            new._Kd, new._Kd_diag = _on_pattern(self._Kd, self._Kd.data * c), self._Kd_diag * c
+            if self._element_pos is not None:  # positions on the pattern, not on its values
+                new._element_pos = (new._Kd if self._element_pos[0] is self._Kd else None, self._element_pos[1])
+        new._solver = None if self._solver is None else self._solver.scaled(c)
+        return new
 
     def snapshot(self) -> dict:
         """The filter's time-varying state as a dict of plain numpy arrays (copies).

@@ -182,6 +182,39 @@ def test_a_solver_built_beforehand_serves_the_updates_as_one_built_on_the_first_
         kf.prepare_solver(solver=small)
 
 
+@pytest.mark.parametrize("information", ["diagonal", "sparse", "dense"])
+def test_a_scaled_filter_is_the_filter_of_the_scaled_prior(information):
+    """scaled(c): K_s -> c K_s, S' -> c S' with the pattern shared; then the same frames as a filter built on c K_s."""
+    rng = np.random.default_rng(15)
+    n, c = 30, 2.0**-20  # a power of two: the scaled matrices are exact
+    K = snake_stiffness(n, membrane=1.0, thin_plate=0.01)
+    s0 = 0.1 + rng.random(n)
+    u0 = rng.standard_normal(n)
+    dyn = LagrangianDynamics(0.5 * K, damping=2.0, process_noise=1e-3)
+    unit = InformationKalmanFilter(K, None, u0, s0, information=information, elements=np.array([[0, 1], [1, 2]]))
+    if information == "diagonal":
+        unit._positions_of_elements()  # the pattern and the positions, found on the unit filter
+    before = unit.snapshot()
+    kf = unit.scaled(c, dynamics=dyn)
+    ref = InformationKalmanFilter(c * K, dyn, u0, c * s0, information=information)
+    assert kf.dynamics is dyn and unit.dynamics is None
+    if information == "diagonal":
+        assert np.shares_memory(kf._prior_pattern().indices, unit._prior_pattern().indices)
+        assert kf._element_pos[0] is kf._prior_pattern() and kf._element_pos[1] is unit._element_pos[1]
+    for H, rinv, d in _scans(rng, n, 4):
+        kf.step(1.0, H, c * rinv, d)
+        ref.step(1.0, H, c * rinv, d)
+    assert _relerr(kf.mean, ref.mean) < 1e-12
+    assert _relerr(kf.information_matrix().toarray(), ref.information_matrix().toarray()) < 1e-12
+    for key, value in unit.snapshot().items():  # the unit filter is unchanged
+        np.testing.assert_array_equal(value, before[key])
+    for bad, msg in ((dict(c=0.0), "positive"), (dict(c=float("nan")), "positive"), (dict(c="2"), "number"),
+                     (dict(c=2.0, dynamics=K), "LagrangianDynamics"),
+                     (dict(c=2.0, dynamics=LagrangianDynamics(snake_stiffness(n + 1, membrane=1.0), damping=1.0)), "nodes")):
+        with pytest.raises(InputError, match=msg):
+            unit.scaled(**bad)
+
+
 def test_diagonal_mode_first_frame_is_the_exact_map():
     rng = np.random.default_rng(14)
     n = 25

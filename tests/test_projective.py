@@ -343,6 +343,8 @@ def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_fr
     """
     import types
 
+    from surfkf.prior import smoothness_weight
+
     V, F = blob(5)
     seq = static_sequence(V, F, n_views=3, intrinsics=Intrinsics.from_fov(160, 120, 40.0), sigma=1e-3, rng=2)
     tm = TriMesh(V, F)
@@ -355,10 +357,17 @@ def test_the_hierarchy_comes_with_the_fuser_and_equals_one_built_on_the_first_fr
 
     settings = FuseSettings(smoothing=smoothing)
     fu = Fuser(template, settings)
-    P0 = fu._unit_solver.ml.levels[0].P
+    unit_kf, unit = fu._unit_parts
+    P0, pattern = unit.ml.levels[0].P, unit_kf._prior_pattern()
     run(fu)
     assert fu.kf._solver.method == "sa" and fu.kf._solver.ml.levels[0].P is P0  # no setup inside a frame
-    assert fu._unit_solver is None  # not kept beside the filter's
+    assert fu._unit_parts is None  # not kept beside the filter's
+    # the filter is the unit one scaled: its pattern and triangle positions shared, not found again
+    Kd = fu.kf._prior_pattern()
+    assert np.shares_memory(Kd.indices, pattern.indices) and Kd is not pattern
+    assert fu.kf._element_pos[0] is Kd and fu.kf._element_pos[1] is unit_kf._element_pos[1]
+    np.testing.assert_allclose(fu.kf.K_s.toarray(), fu.lam / smoothness_weight(1.0, fu.smoothing, settings.prior)
+                               * unit_kf.K_s.toarray(), rtol=1e-14, atol=0)
 
     def build_on_the_data(self, info_density, *args, **kwargs):  # the hierarchy before 2026-12-24
         Fuser._build(self, info_density, *args, **kwargs)
