@@ -515,7 +515,8 @@ class InformationKalmanFilter:
         check that it is symmetric, the pattern with an explicit diagonal, the elements'
         positions in it, a prepared solver's hierarchy) is found once, on a filter at unit
         weight, and shared by its scaled copies.  Scaling ``K_s`` and ``S'`` together before any
-        :meth:`predict` is the filter constructed from ``c K_s`` and ``c S0``; after one, the
+        :meth:`predict` is the filter constructed from ``c K_s`` and ``c S0`` (and, for a dense
+        second-order filter, ``c velocity_information``: all of ``S'`` is scaled); after one, the
         process noise (absolute) is not scaled with them.
 
         Parameters

@@ -334,6 +334,10 @@ def estimate_parameters(
         raise InputError("residuals: contain NaN or inf")
     if isinstance(dim, bool) or dim not in (1, 2, 3):
         raise InputError(f"dim: expected 1, 2 or 3, got {dim!r}")
+    # the compiled EM sizes its log-likelihood record by max_iterations: checked here, once
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, (int, np.integer)) or max_iterations < 0:
+        raise InputError(f"max_iterations: expected a non-negative integer, got {max_iterations!r}")
+    tol = as_positive(tol, "tol", allow_zero=True)
     r = np.abs(r)
     m = r.size
     if scale_bounds is None:

@@ -118,6 +118,11 @@ PCG_RECOMPUTE = 8
 #: residual; tighter, by ``b - A x`` recomputed (one more product).
 RECURRENCE_RTOL = 1e-6
 
+#: ``relative_to='initial'``: the target ``rtol |b - A x0|`` is never below this fraction of
+#: ``|b|``, where rounding stops CG (a warm start within 1e-12 of the solution would otherwise
+#: run to ``maxiter`` and report no convergence; found by review).
+INITIAL_FLOOR = 1e-13
+
 
 @dataclass
 class SolveInfo:
@@ -596,7 +601,8 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500, relative_to
     maxiter : int
     relative_to : {'rhs', 'initial'}
         What ``rtol`` is relative to.  ``'initial'``: a loose tolerance on a warm start still
-        asks for progress from it (with ``'rhs'`` a guess within ``rtol |b|`` takes no step).
+        asks for progress from it (with ``'rhs'`` a guess within ``rtol |b|`` takes no step);
+        the target is at least ``INITIAL_FLOOR |b|``.
 
     Returns
     -------
@@ -615,7 +621,8 @@ def pcg(A, b, M, *, x0=None, rtol: float = 1e-8, maxiter: int = 500, relative_to
     # a zero guess (the filter's warm start when the state is the prediction) needs no product
     r = b.copy() if x0 is None or not x.any() else b - A @ x
     res = [float(np.linalg.norm(r))]
-    tol = rtol * ((res[0] if relative_to == "initial" else np.linalg.norm(b)) or 1.0)
+    bn = float(np.linalg.norm(b))
+    tol = rtol * (bn or 1.0) if relative_to == "rhs" else max(rtol * res[0], INITIAL_FLOOR * bn)
     if res[0] <= tol:
         return x, res
     z = precondition(r)
@@ -1034,7 +1041,7 @@ class MapSolver:
             # tolerances it decides convergence as well, without another product
             rk = res[-1] / bn if tol >= RECURRENCE_RTOL else float(np.linalg.norm(bk - self.A @ xk) / bn)
             worst = rk if np.isnan(rk) else max(worst, rk)
-            goal = tol * res[0] / bn if ref == "initial" else tol
+            goal = max(tol * res[0] / bn, INITIAL_FLOOR) if ref == "initial" else tol
             if not rk <= 10 * goal:  # NaN is not convergence
                 converged = False
         if not converged and self.strict:

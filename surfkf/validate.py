@@ -126,6 +126,11 @@ _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 def as_pose(T, name: str = "pose", *, tol: float = 1e-6) -> np.ndarray:
     """A finite rigid transform ``T : (4, 4) float64`` (rotation with det +1, last row 0 0 0 1).
 
+    A rotation block that is orthonormal only to the given digits (``|R^T R - I|`` up to
+    ``1e3 tol``, e.g. a pose typed into a manifest) is replaced by the nearest rotation (the
+    polar factor ``U V^T`` of its SVD), so that every consumer applies one rigid
+    transform: ``R^T`` is then its inverse, as projection and back-projection assume.
+
     Raises
     ------
     InputError
@@ -146,6 +151,9 @@ def as_pose(T, name: str = "pose", *, tol: float = 1e-6) -> np.ndarray:
             f"{name}: upper-left 3x3 block is not a rotation "
             f"(|R^T R - I| = {err:.3g}, det = {np.linalg.det(R):.3g})"
         )
+    if err > 1e-12:  # beyond rounding: the nearest rotation, not the given matrix
+        U, _, Vt = np.linalg.svd(R)
+        a[:3, :3] = U @ Vt  # a is a copy already
     return a
 
 

@@ -202,6 +202,13 @@ def test_parameter_em_recovers_mixture_and_increases_likelihood():
     assert fixed.model.sigma2 == 0.2 and fixed.model.epsilon == 0.1
     auto = ContaminatedGaussian.auto(r, sig)
     assert np.allclose(auto.sigma1, est.model.sigma1)
+    # the compiled EM sizes its record by max_iterations: a negative or non-integer count is refused
+    assert len(estimate_parameters(r[:100], sig[:100], max_iterations=0).log_likelihood) == 1
+    for bad in (-1, -2, 2.5, True, "3"):
+        with pytest.raises(InputError, match="max_iterations"):
+            estimate_parameters(r[:100], sig[:100], max_iterations=bad)
+    with pytest.raises(InputError, match="tol"):
+        estimate_parameters(r[:100], sig[:100], tol=-1.0)
 
 
 def _reference_em(r, base, scale, eps, s2, dim, fit_scale, fit_epsilon, fit_s2, sb, eb, s2_lo, upper, iterations):

@@ -46,6 +46,28 @@ def test_look_at_target_projects_to_principal_point_and_axes():
     np.testing.assert_allclose(cam.sensor_to_world(cam.world_to_sensor([eye + 1.0])), [eye + 1.0], atol=1e-14)
 
 
+def test_a_pose_orthonormal_to_its_digits_is_snapped_to_the_nearest_rotation():
+    """as_pose: R^T R = I to 1e-4 (a pose typed with few digits) becomes the polar factor of R.
+
+    Projection uses R^T as R's inverse; a matrix that is not a rotation would make the
+    world-to-sensor and sensor-to-world maps disagree (found by review).
+    """
+    T = sim.look_at((0.4, -0.3, 0.25), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+    assert as_pose(T) is not T and np.array_equal(as_pose(T), T)  # a rotation to rounding: kept as given
+    rounded = T.copy()
+    rounded[:3, :3] = np.round(T[:3, :3], 4)
+    err = np.abs(rounded[:3, :3].T @ rounded[:3, :3] - np.eye(3)).max()
+    assert 1e-12 < err < 1e-3
+    P = as_pose(rounded)
+    R = P[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-15)
+    assert np.linalg.det(R) > 0 and np.abs(R - rounded[:3, :3]).max() < 1e-4
+    np.testing.assert_array_equal(P[:3, 3], rounded[:3, 3])
+    U, _, Vt = np.linalg.svd(rounded[:3, :3])
+    np.testing.assert_allclose(R, U @ Vt, atol=1e-15)  # the nearest rotation (Frobenius)
+    assert np.abs(rounded[:3, :3] - np.round(T[:3, :3], 4)).max() == 0  # the input is not mutated
+
+
 def test_look_at_degenerate_up_still_gives_rotation_and_errors():
     T = sim.look_at((0, 0, 1.0), (0, 0, 0), up=(0, 0, 1))
     as_pose(T)

@@ -260,6 +260,26 @@ def test_pcg_with_the_identity_as_preconditioner_is_plain_cg():
     assert np.linalg.norm(A @ x - b) <= 1e-9 * np.linalg.norm(b)
 
 
+def test_rtol_relative_to_the_initial_residual_stops_at_rounding_on_a_start_at_the_solution():
+    """A warm start within 1e-12 of the solution: ``rtol`` of its residual is below rounding.
+
+    The target is floored at ``INITIAL_FLOOR |b|``, so CG stops instead of running to
+    ``maxiter`` and reporting no convergence (found by review).
+    """
+    from surfkf.solve import INITIAL_FLOOR
+
+    K, H, d, X, _ = _problem(n=48, order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    x_exact = spd_solve(A, b)
+    x0 = x_exact + 1e-12 * np.abs(x_exact).max()
+    s = MapSolver(A, method="sa", coordinates=X, rtol=1e-8, relative_to="initial", strict=True, maxiter=300)
+    x, info = s.solve(b, x0=x0)
+    assert info.converged and info.iterations < 20
+    assert np.linalg.norm(b - A @ x) <= 10 * INITIAL_FLOOR * np.linalg.norm(b)
+    _, res = pcg(A, b, s._cycle, x0=x0, rtol=1e-8, maxiter=300, relative_to="initial")
+    assert len(res) - 1 < 20
+
+
 def test_rtol_relative_to_the_initial_residual_makes_a_warm_start_progress():
     """``relative_to='initial'``: a loose rtol still reduces a good warm start's residual by rtol.
 
