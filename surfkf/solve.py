@@ -222,18 +222,18 @@ def _on_pattern(pattern: sp.csr_matrix, data: np.ndarray) -> sp.csr_matrix:
     return M
 
 
-def _same_pattern(A, indptr, indices) -> bool:
+def _same_pattern(A, indptr, indices, *, compare: bool = True) -> bool:
     """Whether csr ``A`` has the pattern ``(indptr, indices)``: the same read-only memory (cheap), or equal arrays.
 
     The memory shortcut only for read-only views (matrices on a fixed pattern, :func:`_on_pattern`):
-    a writable array could have been edited in place.
+    a writable array could have been edited in place.  ``compare=False``: the shortcut alone.
     """
     if A.shape[0] != indptr.shape[0] - 1 or A.nnz != indices.shape[0]:
         return False
     for a, b in ((A.indptr, indptr), (A.indices, indices)):
         same = (not a.flags.writeable and a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
                 and a.dtype == b.dtype and a.shape == b.shape and a.strides == b.strides)
-        if not (same or np.array_equal(a, b)):
+        if not (same or (compare and np.array_equal(a, b))):
             return False
     return True
 
@@ -504,12 +504,25 @@ class VCycle:
         from .jit import unsigned
 
         levels = self._levels_in
+        # Each level's diagonal positions, kept per pattern: an update changes the values on
+        # the same (read-only, shared) pattern, whose search need not be repeated.
+        previous_patterns = previous._patterns if previous is not None else []
+        known = []
+        for k, lv in enumerate(levels[:-1]):
+            pp = previous_patterns[k] if k < len(previous_patterns) else None
+            same = pp is not None and pp[2] is not None and _same_pattern(lv.A, pp[0], pp[1], compare=False)
+            known.append(pp[2] if same else None)
         # a power of two: exact, and the cycle of c A is (1/c) times the cycle of A
         self._c = 1.0
         if self.dtype == np.float32:
-            # max |a_ij| is max a_ii for an SPD matrix, and needs no search for the diagonal
+            # max |a_ij| is max a_ii for an SPD matrix: over the diagonal where its positions
+            # are known (40k: 0.05 against 0.14 ms), else over all entries (no search)
             data = levels[0].A.data
-            d = max(float(data.max()), -float(data.min())) if data.size else 0.0
+            if known and known[0] is not None:
+                diagonal = data[known[0][2]]
+                d = max(float(diagonal.max()), -float(diagonal.min())) if diagonal.size else 0.0
+            else:
+                d = max(float(data.max()), -float(data.min())) if data.size else 0.0
             if np.isfinite(d) and d > 0.0:
                 self._c = float(2.0 ** -np.round(np.log2(d)))
         # transfers unchanged since `previous` (an update changes only the A's) keep their copies
@@ -518,10 +531,15 @@ class VCycle:
             old = {id(src): (src, cp) for src, cp in previous._sources}
         self._sources = []
         self._levels = []
-        for lv in levels[:-1]:
+        self._patterns = []
+        for lv, kn in zip(levels[:-1], known):
             A = _sorted_csr(lv.A)
             ptr, idx = unsigned(A.indptr), unsigned(A.indices)
-            val, dinv, diag, split = prepare(ptr, idx, A.data, self._c, self.dtype)
+            val, dinv, diag, split, dpos = prepare(ptr, idx, A.data, self._c, self.dtype,
+                                                   known=None if kn is None else kn[:2])
+            if kn is None:  # usable next time if no diagonal is stored twice
+                kn = (split, dpos, dpos[dpos >= 0]) if not (dpos < -1).any() else None
+            self._patterns.append((A.indptr, A.indices, kn))
             src, cp = old.get(id(lv.P), (None, None))
             if src is not lv.P:
                 P = _sorted_csr(lv.P)
@@ -529,15 +547,15 @@ class VCycle:
                       int(P.shape[1]))
             self._sources.append((lv.P, cp))
             self._levels.append((ptr, idx, val, dinv, diag, split) + cp)
-        Ac = levels[-1].A * self._c
+        Ac = levels[-1].A  # scaled by c as a dense array where it is factored densely (no sparse copy)
         self._dense = None
         if Ac.shape[0] <= DENSE_COARSE:
             try:
-                self._dense = sla.cho_factor(Ac.toarray())
+                self._dense = sla.cho_factor(Ac.toarray() * self._c)
             except np.linalg.LinAlgError:  # numerically semidefinite (no data yet): pivot instead
                 self._dense = None
         if self._dense is None:
-            self._lu = spla.splu(sp.csc_matrix(Ac))
+            self._lu = spla.splu(sp.csc_matrix(Ac * self._c))
 
     def _coarse(self, b):
         import scipy.linalg as sla

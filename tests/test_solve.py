@@ -611,7 +611,7 @@ def test_the_compiled_sweep_skips_rows_without_a_positive_diagonal():
     amg_core.gauss_seidel(A.indptr, A.indices, A.data, ref, b, 0, 60, 1)
     amg_core.gauss_seidel(A.indptr, A.indices, A.data, ref, b, 59, -1, -1)
     ptr, idx = unsigned(A.indptr), unsigned(A.indices)
-    val, dinv, diag, split = prepare(ptr, idx, A.data, 1.0, np.float64)
+    val, dinv, diag, split, dpos = prepare(ptr, idx, A.data, 1.0, np.float64)
     x = np.zeros(60)
     empty = np.zeros(1, dtype=np.uint32)  # no correction: P with no entries
     correct_smooth(np.zeros(61, dtype=np.uint32), empty, np.zeros(1), np.zeros(1), ptr, idx, val, dinv, x, b)
@@ -627,6 +627,43 @@ def test_the_compiled_sweep_skips_rows_without_a_positive_diagonal():
     np.testing.assert_allclose(x2, ref, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(bc, P.T @ (b - A @ ref), rtol=1e-12, atol=1e-12)
     assert abs((b - A @ ref)[7]) > 0.1  # the row left alone keeps its residual
+
+
+def test_an_update_on_the_same_pattern_reuses_the_diagonal_search_with_the_same_cycle():
+    """VCycle after MapSolver.update on a fixed (read-only) pattern: prepare(known=) converts the
+    values only; the cycle equals one built from scratch bit for bit."""
+    from surfkf.cycle_kernel import prepare
+    from surfkf.jit import unsigned
+    from surfkf.solve import _on_pattern, _sorted_csr
+
+    K, H, d, X, rng = _problem(n=48, order=2)
+    A, b = map_system(K, H, np.ones(H.shape[0]), d)
+    pattern = _sorted_csr(A)
+    s = MapSolver(_on_pattern(pattern, pattern.data.copy()), method="sa", coordinates=X, fixed=K)
+    before = s._cycle
+    A2, _ = map_system(K, H, rng.uniform(0.5, 2.0, H.shape[0]), d)
+    A2 = _sorted_csr(A2)
+    assert np.array_equal(A2.indices, pattern.indices)  # the same pattern, other values
+    s.update(_on_pattern(pattern, A2.data.copy()))
+    after = s._cycle
+    assert after._patterns[0][2] is before._patterns[0][2]  # the finest level's search, reused
+    fresh = VCycle(s.ml.levels)
+    assert fresh._c == after._c
+    np.testing.assert_array_equal(after(b), fresh(b))
+    for got, want in zip(after._levels[0][:6], fresh._levels[0][:6]):
+        np.testing.assert_array_equal(got, want)
+    # prepare: the known path equals the search; a diagonal stored twice is marked -2
+    M = sp.csr_matrix((np.array([2.0, 1.0, 1.0, 3.0, 0.5]), np.array([0, 1, 0, 1, 1]), np.array([0, 2, 5])),
+                      shape=(2, 2))  # row 1 stores its diagonal twice
+    ptr, idx = unsigned(M.indptr), unsigned(M.indices)
+    val, dinv, diag, split, dpos = prepare(ptr, idx, M.data, 0.5, np.float64)
+    np.testing.assert_array_equal(dpos, [0, -2])
+    assert diag[1] == 0.5 * 3.5  # summed
+    P = pattern
+    full = prepare(unsigned(P.indptr), unsigned(P.indices), A2.data, 0.25, np.float32)
+    fast = prepare(unsigned(P.indptr), unsigned(P.indices), A2.data, 0.25, np.float32, known=full[3:5])
+    for got, want in zip(fast, full):
+        np.testing.assert_array_equal(got, want)
 
 
 def test_unsigned_views_share_memory_and_refuse_other_types():
