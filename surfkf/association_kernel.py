@@ -92,8 +92,6 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
     t = F.shape[0]
     k = pattern.shape[0]
     h, w = D.shape
-    # pass 1: the triangles facing the sensor (back faces and grazing ones: the view ray to the
-    # centroid against the normal); the row buffers are sized by them, not by all triangles
     n = V.shape[0]
     X = np.empty((n, 3))  # the corners in the sensor frame, R^T (V - c)
     M = np.empty((n, 3))  # the offset directions, R^T N
@@ -103,6 +101,8 @@ def associate_rows(V, F, Nd, D, fx, fy, cx, cy, R, c, sig_img, sigma, gate, patt
         for a in range(3):
             X[i, a] = R[0, a] * dx + R[1, a] * dy + R[2, a] * dz
             M[i, a] = R[0, a] * ax + R[1, a] * ay + R[2, a] * az
+    # pass 1: the triangles facing the sensor (back faces and grazing ones: the view ray to the
+    # centroid against the normal); the row buffers are sized by them, not by all triangles
     front = np.empty(t, np.int64)
     n_front = 0
     mc2 = min_cos * min_cos

@@ -73,7 +73,7 @@ ROBUST_SAMPLE = 2048
 #: cycle and hierarchy update beat a stronger cycle.  Measured on ``scripts/bench_fuse_speed.py``'s
 #: frames, 0.05 / 0.2 / 0.3: a steady 40k-vertex depth frame 27.5-29.1 / 25.9-27.9 / 25.8-27.8 ms,
 #: the solver's setup 372-377 / 319-327 / 301-316 ms, the same chamfer (10k: 8.5-9.4 / 8.4-8.6 /
-#: 8.3 ms, setup 93-96 / 80-81 / 75 ms).  Beyond 0.2 the weaker cycle shows: on the 6-view blob
+#: 8.3-15.0 ms, setup 93-96 / 80-81 / 75-89 ms; three runs each, the 0.3 ranges widened by one slow run).  Beyond 0.2 the weaker cycle shows: on the 6-view blob
 #: of ``tests/test_projective.py`` the filter ends 6-7 um from the exact one at 0.2 and 12-13 um
 #: at 0.3 (estimation error 80-84 um); at 0.5 some frames take two iterations.
 FUSE_PREFILTER = 0.2
